@@ -1,0 +1,78 @@
+"""Rich tables of the store's datasets and of an ingest manifest."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from rich.table import Table
+
+from pipelines.ingest import ManifestRow
+
+
+def _samples(description: dict[str, Any], split: str) -> int:
+    return sum(e["samples"] for e in description["experiments"] if e["split"] == split)
+
+
+def _period(description: dict[str, Any]) -> str:
+    if description["info"].get("period_known") == "false":
+        return f"{description['dt']:g} (sample units)"
+    return f"{description['dt']:g} s"
+
+
+def datasets_table(descriptions: Sequence[dict[str, Any]]) -> Table:
+    """One row per dataset: experiments, samples per split, channels, period."""
+    table = Table(title="Datasets")
+    for header in ("dataset", "experiments", "train", "test", "inputs", "outputs", "period", "description"):
+        table.add_column(header, justify="right" if header in ("experiments", "train", "test") else "left")
+    for d in descriptions:
+        channels = {role: [c for c in d["channels"] if c["role"] == role] for role in ("input", "output")}
+        table.add_row(
+            d["dataset"],
+            str(len(d["experiments"])),
+            str(_samples(d, "train")),
+            str(_samples(d, "test")),
+            str(len(channels["input"])),
+            str(len(channels["output"])),
+            _period(d),
+            d["description"],
+        )
+    return table
+
+
+def dataset_detail(description: dict[str, Any]) -> list[Table]:
+    """Channels with units and training statistics; experiments with provenance."""
+    d = description
+    protocol = d["protocol"]
+    channels = Table(
+        title=f"{d['dataset']}: {d['description']}\nperiod {_period(d)}, "
+        f"NARX history L_u={protocol['history_u']}, L_y={protocol['history_y']}"
+    )
+    for header in ("column", "role", "unit", "train mean", "train std"):
+        channels.add_column(header)
+    for c in d["channels"]:
+        stats = d["normalization"][c["column"]]
+        channels.add_row(c["column"], c["role"], c["unit"], f"{stats['mean']:.6g}", f"{stats['std']:.6g}")
+    experiments = Table(title=f"{len(d['experiments'])} experiments: "
+                        f"{_samples(d, 'train')} train, {_samples(d, 'test')} test samples")
+    for header in ("experiment", "split", "samples", "source", "sha256"):
+        experiments.add_column(header, overflow="fold")
+    for e in d["experiments"]:
+        experiments.add_row(e["name"], e["split"], str(e["samples"]), e["source"], e["sha256"])
+    info = Table(title="info")
+    info.add_column("key")
+    info.add_column("value")
+    for key, value in sorted(d["info"].items()):
+        info.add_row(key, value)
+    return [channels, experiments, info]
+
+
+def manifest_table(manifest: Sequence[ManifestRow]) -> Table:
+    """The ingest flow's outcome per dataset."""
+    table = Table(title="Ingest manifest")
+    for header in ("dataset", "status", "rows", "sha256"):
+        table.add_column(header, justify="right" if header == "rows" else "left")
+    for row in manifest:
+        detail = row["sha256"][:16] if row["status"] != "failed" else row["error"]
+        table.add_row(row["dataset"], row["status"], str(row["rows"]), detail)
+    return table

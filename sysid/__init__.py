@@ -1,0 +1,10 @@
+"""Deft system identification: dynamics models and the data they learn from.
+
+Shape notation, used in every docstring of this package:
+``S`` samples, ``B`` batch, ``T`` time steps, ``Dx`` latent state,
+``Du`` input and ``Dy`` output dimension.
+
+Subpackages:
+    data: experiments and datasets, raw-file readers, ROS bag ingest and the
+        Parquet store (``sysid.data``).
+"""

@@ -1,0 +1,360 @@
+"""ROS bag ingest: named message fields onto one uniform time grid.
+
+A mapping file (YAML) names, for each channel, the topic and the field path
+inside the message, and the unit::
+
+    period: 0.02          # s; default: the largest per-channel median message interval
+    max_gap: 0.1          # s; default: 5 periods. Longer gaps split experiments
+    clock: log            # log (bag receive time) or header (msg.header.stamp)
+    test_fraction: 0.0    # the last fraction of each experiment becomes test data
+    history: {u: 2, y: 2} # NARX protocol L_u, L_y
+    channels:
+      u.v_cmd: {topic: /cmd_vel, field: linear.x, unit: m/s}
+      y.elbow_angle: {topic: /joint_states, field: "position[2]", unit: rad}
+      y.base_x: {topic: /tf, field: "transforms[child_frame_id=base_link].transform.translation.x", unit: m}
+
+Field paths are attribute names joined by dots; ``name[i]`` indexes an array
+and ``name[key=value]`` picks the element whose ``key`` equals ``value``
+(messages without such an element give no sample for that channel).
+
+Resampling: grid points ``t_k = t_start + k * period`` from the latest first
+sample to the earliest last sample over all channels. Outputs (measurements)
+are interpolated linearly between the bracketing messages; inputs (commands)
+are held from the last message at or before ``t_k`` (zero-order hold). A grid
+point that falls inside a gap longer than ``max_gap`` of any channel is
+dropped, and the runs of remaining points become separate experiments.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from numpy.typing import NDArray
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+
+from sysid.data.errors import DataError
+from sysid.data.experiment import Channel, Dataset, Experiment, Protocol, Provenance
+
+_SEGMENT = re.compile(r"^(?P<name>[A-Za-z_]\w*)(?:\[(?P<selector>[^\]]+)\])?$")
+_MAPPING_KEYS = {"period", "max_gap", "clock", "test_fraction", "history", "channels", "description"}
+_CHANNEL_KEYS = {"topic", "field", "unit"}
+MIN_SAMPLES = 2
+
+
+@dataclass(frozen=True)
+class ChannelSource:
+    """Where one channel's samples come from."""
+
+    channel: Channel
+    topic: str
+    field: str
+
+
+@dataclass(frozen=True)
+class BagMapping:
+    """A parsed mapping file."""
+
+    channels: tuple[ChannelSource, ...]
+    period: float | None = None
+    max_gap: float | None = None
+    clock: str = "log"
+    test_fraction: float = 0.0
+    history_u: int = 2
+    history_y: int = 2
+    description: str = ""
+
+
+def _positive(value: Any, what: str, source: Path) -> float:
+    if not isinstance(value, int | float) or isinstance(value, bool) or not value > 0:
+        raise DataError(source, f"'{what}' must be a positive number of seconds, got {value!r}")
+    return float(value)
+
+
+def load_mapping(path: str | Path) -> BagMapping:
+    """Parse and check a mapping file.
+
+    Raises:
+        DataError: missing file, invalid YAML, unknown keys, bad values, or no output channel.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(path, "mapping file not found")
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        raise DataError(path, f"invalid YAML: {error}") from error
+    if not isinstance(raw, dict) or not isinstance(raw.get("channels"), dict) or not raw["channels"]:
+        raise DataError(path, "a mapping needs a 'channels' table: {u.NAME|y.NAME: {topic, field, unit}}")
+    if unknown := set(raw) - _MAPPING_KEYS:
+        raise DataError(path, f"unknown keys {sorted(unknown)} (known: {sorted(_MAPPING_KEYS)})")
+    sources = []
+    for column, spec in raw["channels"].items():
+        if not isinstance(spec, dict) or {"topic", "field"} - set(spec) or set(spec) - _CHANNEL_KEYS:
+            raise DataError(path, f"channel '{column}' needs exactly the keys topic, field and unit")
+        channel = Channel.from_column(str(column), str(spec.get("unit", "a.u.")), str(path))
+        field_path = str(spec["field"])
+        for segment in field_path.split("."):
+            if not _SEGMENT.match(segment):
+                raise DataError(path, f"channel '{column}': malformed field path '{field_path}'")
+        sources.append(ChannelSource(channel, str(spec["topic"]), field_path))
+    if not any(s.channel.role == "output" for s in sources):
+        raise DataError(path, "no output channel: name at least one channel 'y.<name>'")
+    clock = raw.get("clock", "log")
+    if clock not in ("log", "header"):
+        raise DataError(path, f"'clock' must be 'log' or 'header', got {clock!r}")
+    fraction = raw.get("test_fraction", 0.0)
+    if not isinstance(fraction, int | float) or not 0 <= fraction < 1:
+        raise DataError(path, f"'test_fraction' must be in [0, 1), got {fraction!r}")
+    history = raw.get("history", {})
+    if not isinstance(history, dict) or set(history) - {"u", "y"}:
+        raise DataError(path, "'history' must be a table {u: L_u, y: L_y}")
+    return BagMapping(
+        channels=tuple(sources),
+        period=None if raw.get("period") is None else _positive(raw["period"], "period", path),
+        max_gap=None if raw.get("max_gap") is None else _positive(raw["max_gap"], "max_gap", path),
+        clock=clock,
+        test_fraction=float(fraction),
+        history_u=int(history.get("u", 2)),
+        history_y=int(history.get("y", 2)),
+        description=str(raw.get("description", "")),
+    )
+
+
+class _FieldError(Exception):
+    pass
+
+
+def resolve_field(message: Any, field_path: str) -> float | None:
+    """The numeric value at ``field_path`` in a deserialized message.
+
+    Returns:
+        The value, or ``None`` when a ``[key=value]`` selector matches no element.
+
+    Raises:
+        _FieldError: unknown attribute, index out of range, or a non-numeric value.
+    """
+    value = message
+    for segment in field_path.split("."):
+        match = _SEGMENT.match(segment)
+        if match is None:
+            raise _FieldError(f"malformed segment '{segment}'")
+        if not hasattr(value, match["name"]):
+            fields = [f for f in getattr(value, "__dataclass_fields__", {}) if f != "__msgtype__"]
+            raise _FieldError(f"no field '{match['name']}' (fields: {', '.join(fields)})")
+        value = getattr(value, match["name"])
+        selector = match["selector"]
+        if selector is None:
+            continue
+        if "=" in selector:
+            key, _, wanted = selector.partition("=")
+            chosen = [e for e in value if str(getattr(e, key, None)) == wanted]
+            if not chosen:
+                return None
+            value = chosen[0]
+        elif selector.isdigit():
+            if int(selector) >= len(value):
+                raise _FieldError(f"index {selector} out of range in '{segment}' (length {len(value)})")
+            value = value[int(selector)]
+        else:
+            raise _FieldError(f"selector '[{selector}]' must be an index or key=value")
+    if isinstance(value, bool | int | float | np.number):
+        return float(value)
+    raise _FieldError(f"value of type {type(value).__name__} is not numeric")
+
+
+def bag_sha256(path: Path) -> str:
+    """sha256 of a bag file, or of a ROS2 bag folder's files (names and bytes, sorted)."""
+    h = hashlib.sha256()
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    for file in files:
+        if path.is_dir():
+            h.update(str(file.relative_to(path)).encode())
+        h.update(file.read_bytes())
+    return h.hexdigest()
+
+
+def read_channels(bag: Path, mapping: BagMapping, mapping_path: Path) -> tuple[
+    list[NDArray[np.int64]], list[NDArray[np.float64]], int
+]:
+    """Samples of every mapped channel.
+
+    Returns:
+        Per channel the times in ns relative to the reference, shape ``(N_c,)``,
+        the values, shape ``(N_c,)``, and the reference time in ns.
+    """
+    times: list[list[int]] = [[] for _ in mapping.channels]
+    values: list[list[float]] = [[] for _ in mapping.channels]
+    try:
+        reader = AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+        reader.open()
+    except Exception as error:  # rosbags raises several types for corrupt headers
+        raise DataError(bag, f"cannot open bag (empty, truncated or corrupt?): {error}") from error
+    try:
+        available = {c.topic: c.msgtype for c in reader.connections}
+        for source in mapping.channels:
+            if source.topic not in available:
+                topics = ", ".join(sorted(available)) or "none"
+                raise DataError(
+                    bag,
+                    f"topic '{source.topic}' of channel '{source.channel.column}' "
+                    f"(mapping {mapping_path}) not in the bag; topics: {topics}",
+                )
+        wanted = {s.topic for s in mapping.channels}
+        connections = [c for c in reader.connections if c.topic in wanted]
+        for connection, log_time, raw in reader.messages(connections=connections):
+            message = reader.deserialize(raw, connection.msgtype)
+            for k, source in enumerate(mapping.channels):
+                if source.topic != connection.topic:
+                    continue
+                try:
+                    value = resolve_field(message, source.field)
+                except _FieldError as error:
+                    raise DataError(
+                        bag,
+                        f"field '{source.field}' of channel '{source.channel.column}' on topic "
+                        f"'{source.topic}' ({connection.msgtype}): {error}",
+                    ) from error
+                if value is None:
+                    continue
+                if mapping.clock == "header":
+                    stamp = getattr(getattr(message, "header", None), "stamp", None)
+                    if stamp is None:
+                        raise DataError(bag, f"clock 'header': topic '{source.topic}' has no header")
+                    log_time = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+                times[k].append(int(log_time))
+                values[k].append(value)
+    except DataError:
+        raise
+    except Exception as error:
+        raise DataError(bag, f"cannot read messages (truncated or corrupt bag?): {error}") from error
+    finally:
+        reader.close()
+    for k, source in enumerate(mapping.channels):
+        if not times[k]:
+            raise DataError(bag, f"no samples for channel '{source.channel.column}' on '{source.topic}'")
+    reference = min(t[0] for t in times)
+    return [np.asarray(t, np.int64) - reference for t in times], [np.asarray(v) for v in values], reference
+
+
+def _check_channel(
+    bag: Path, source: ChannelSource, t: NDArray[np.float64], v: NDArray[np.float64], clock: str
+) -> None:
+    where = f"channel '{source.channel.column}' (topic '{source.topic}', clock '{clock}')"
+    steps = np.diff(t)
+    if (steps < 0).any():
+        k = int(np.argmax(steps < 0))
+        raise DataError(bag, f"{where}: non-monotonic timestamps at messages {k} and {k + 1}")
+    if (steps == 0).any():
+        k = int(np.argmax(steps == 0))
+        hint = "; messages logged in one batch? try 'clock: header'" if clock == "log" else ""
+        raise DataError(bag, f"{where}: duplicate timestamp at messages {k} and {k + 1}{hint}")
+    if not np.isfinite(v).all():
+        raise DataError(bag, f"{where}: {int((~np.isfinite(v)).sum())} NaN/Inf value(s)")
+
+
+def resample(
+    times: list[NDArray[np.float64]],
+    values: list[NDArray[np.float64]],
+    hold: list[bool],
+    period: float,
+    max_gap: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
+    """Put asynchronous channels on one uniform grid.
+
+    Args:
+        times: per channel, message times in s, increasing, shape ``(N_c,)``.
+        values: per channel, values, shape ``(N_c,)``.
+        hold: per channel, ``True`` for zero-order hold (commands), ``False`` for
+            linear interpolation (measurements).
+        period: grid period in s.
+        max_gap: grid points inside a longer gap between messages are invalid.
+
+    Returns:
+        Grid ``(K,)``, resampled values ``(K, C)`` and the valid-point mask ``(K,)``.
+    """
+    start = max(t[0] for t in times)
+    end = min(t[-1] for t in times)
+    count = int(np.floor((end - start) / period + 1e-9)) + 1 if end >= start else 0
+    grid = start + period * np.arange(count)
+    columns = np.empty((count, len(times)))
+    valid = np.ones(count, dtype=bool)
+    for c, (t, v) in enumerate(zip(times, values, strict=True)):
+        last = np.clip(np.searchsorted(t, grid, side="right") - 1, 0, t.size - 1)
+        nxt = np.minimum(last + 1, t.size - 1)
+        on_sample = np.isclose(t[last], grid, rtol=0, atol=1e-9)
+        valid &= on_sample | (t[nxt] - t[last] <= max_gap)
+        columns[:, c] = v[last] if hold[c] else np.interp(grid, t, v)
+    return grid, columns, valid
+
+
+def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+
+
+def read_bag(bag: str | Path, mapping_path: str | Path, name: str, source: str | None = None) -> Dataset:
+    """Read a ROS1 or ROS2 (sqlite3, mcap) bag into a dataset through a mapping file.
+
+    Args:
+        bag: a ``.bag`` or ``.mcap`` file, or a ROS2 bag folder.
+        mapping_path: the mapping YAML (module docstring).
+        name: dataset name.
+        source: provenance name of the bag (defaults to the path as given).
+
+    Raises:
+        DataError: naming the bag or mapping file and the problem.
+    """
+    bag, mapping_path = Path(bag), Path(mapping_path)
+    mapping = load_mapping(mapping_path)
+    if not bag.exists():
+        raise DataError(bag, "bag not found")
+    times_ns, values, reference = read_channels(bag, mapping, mapping_path)
+    times = [t / 1e9 for t in times_ns]
+    for src, t, v in zip(mapping.channels, times, values, strict=True):
+        _check_channel(bag, src, t, v, mapping.clock)
+    # Median intervals in whole nanoseconds, so a 50 Hz topic gives exactly 0.02 s.
+    medians = [round(float(np.median(np.diff(t)))) / 1e9 for t in times_ns if t.size > 1]
+    period = mapping.period or (max(medians) if medians else None)
+    if period is None:
+        raise DataError(bag, "one message per channel: give 'period' in the mapping")
+    max_gap = mapping.max_gap or 5 * period
+    hold = [s.channel.role == "input" for s in mapping.channels]
+    grid, columns, valid = resample(times, values, hold, period, max_gap)
+    runs = [(a, b) for a, b in _runs(valid) if b - a >= MIN_SAMPLES]
+    if not runs:
+        raise DataError(bag, f"no stretch of {MIN_SAMPLES}+ samples where all channels have data")
+    inputs = tuple(s.channel for s in mapping.channels if s.channel.role == "input")
+    outputs = tuple(s.channel for s in mapping.channels if s.channel.role == "output")
+    order = [s.channel for s in mapping.channels]
+    u_cols = [order.index(c) for c in inputs]
+    y_cols = [order.index(c) for c in outputs]
+    provenance = Provenance(source or str(bag), bag_sha256(bag))
+    experiments = []
+    for k, (a, b) in enumerate(runs):
+        n_test = round(mapping.test_fraction * (b - a))
+        for split, lo, hi, suffix in (("train", a, b - n_test, ""), ("test", b - n_test, b, "-test")):
+            if hi - lo < MIN_SAMPLES:
+                continue
+            experiments.append(
+                Experiment(
+                    name=f"seg{k}{suffix}", t=grid[lo:hi], u=columns[lo:hi, u_cols],
+                    y=columns[lo:hi, y_cols], inputs=inputs, outputs=outputs, dt=period,
+                    split=split, provenance=provenance,  # type: ignore[arg-type]
+                )
+            )
+    info = {
+        "bag_start_ns": str(reference), "clock": mapping.clock, "max_gap_s": repr(max_gap),
+        "mapping": mapping_path.name, "dropped_grid_points": str(int((~valid).sum())),
+    }
+    return Dataset(
+        name=name, experiments=tuple(experiments),
+        protocol=Protocol(history_u=mapping.history_u, history_y=mapping.history_y),
+        description=mapping.description or f"ROS bag {bag.name}", info=info,
+    )

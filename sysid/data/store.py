@@ -1,0 +1,270 @@
+"""The Parquet store: one hive-partitioned dataset for all datasets.
+
+Layout: ``STORE/dataset=NAME/split=SPLIT/part-0.parquet``, one row per
+sample with columns ``experiment``, ``t`` and one float64 column per channel
+(``u.<name>``, ``y.<name>``). Channel units and roles sit in the field
+metadata; the whole dataset description (channels, protocol, normalization,
+experiments with provenance) sits as JSON under the schema metadata key
+``deft``, identical in every split file.
+
+Writes are atomic per dataset: the new ``dataset=NAME`` folder is written
+beside the old one under a dot-prefixed name (ignored by pyarrow and DuckDB)
+and swapped in by renames, so readers see the old or the new dataset, never a
+mix. A write whose bytes equal what is stored touches nothing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import shutil
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from sysid.data.errors import DataError
+from sysid.data.experiment import (
+    SPLITS,
+    Channel,
+    Dataset,
+    Experiment,
+    Protocol,
+    Provenance,
+    Split,
+)
+
+FORMAT = "deft-dataset/1"
+METADATA_KEY = b"deft"
+PART_FILE = "part-0.parquet"
+
+
+@dataclass(frozen=True)
+class WriteResult:
+    """What :func:`write_dataset` did."""
+
+    status: Literal["written", "unchanged"]
+    rows: int
+    """Samples over all splits."""
+    sha256: str
+    """Digest over the stored split files, in split order."""
+
+
+def dataset_dir(store: Path, name: str) -> Path:
+    return Path(store) / f"dataset={name}"
+
+
+def _description(dataset: Dataset) -> dict[str, Any]:
+    norm = dataset.normalization
+    stats = {
+        c.column: {"mean": float(m), "std": float(s)}
+        for channels, means, stds in (
+            (dataset.inputs, norm.u_mean, norm.u_std),
+            (dataset.outputs, norm.y_mean, norm.y_std),
+        )
+        for c, m, s in zip(channels, means, stds, strict=True)
+    }
+    return {
+        "format": FORMAT,
+        "dataset": dataset.name,
+        "description": dataset.description,
+        "dt": dataset.dt,
+        "channels": [
+            {"column": c.column, "name": c.name, "role": c.role, "unit": c.unit}
+            for c in dataset.inputs + dataset.outputs
+        ],
+        "protocol": {"history_u": dataset.protocol.history_u, "history_y": dataset.protocol.history_y},
+        "normalization": stats,
+        "experiments": [
+            {
+                "name": e.name,
+                "split": e.split,
+                "samples": e.num_samples,
+                "source": e.provenance.source,
+                "sha256": e.provenance.sha256,
+            }
+            for e in dataset.experiments
+        ],
+        "info": dataset.info,
+    }
+
+
+def _split_table(dataset: Dataset, split: Split, description: dict[str, Any]) -> pa.Table:
+    experiments = dataset.split(split)
+    fields = [pa.field("experiment", pa.string()), pa.field("t", pa.float64(), metadata={"unit": "s"})]
+    fields += [
+        pa.field(c.column, pa.float64(), metadata={"unit": c.unit, "role": c.role})
+        for c in dataset.inputs + dataset.outputs
+    ]
+    metadata = {METADATA_KEY: json.dumps(description, sort_keys=True).encode()}
+    schema = pa.schema(fields, metadata=metadata)
+    if not experiments:
+        return schema.empty_table()
+    names = np.concatenate([np.full(e.num_samples, e.name, dtype=object) for e in experiments])
+    u = np.concatenate([e.u for e in experiments])
+    y = np.concatenate([e.y for e in experiments])
+    columns = [pa.array(names, pa.string()), pa.array(np.concatenate([e.t for e in experiments]))]
+    columns += [pa.array(u[:, i]) for i in range(u.shape[1])]
+    columns += [pa.array(y[:, i]) for i in range(y.shape[1])]
+    return pa.Table.from_arrays(columns, schema=schema)
+
+
+def encode(dataset: Dataset) -> dict[Split, bytes]:
+    """The Parquet bytes of each split file; deterministic for equal datasets."""
+    description = _description(dataset)
+    encoded: dict[Split, bytes] = {}
+    for split in SPLITS:
+        buffer = io.BytesIO()
+        pq.write_table(_split_table(dataset, split, description), buffer, compression="zstd")
+        encoded[split] = buffer.getvalue()
+    return encoded
+
+
+def _digest(files: dict[Split, bytes]) -> str:
+    h = hashlib.sha256()
+    for split in SPLITS:
+        h.update(hashlib.sha256(files[split]).digest())
+    return h.hexdigest()
+
+
+def _recover(store: Path, name: str) -> None:
+    """Put back a dataset folder left aside by a swap that was interrupted."""
+    final = dataset_dir(store, name)
+    leftovers = sorted(store.glob(f".old-{name}-*"))
+    if not final.exists() and leftovers:
+        os.rename(leftovers[-1], final)
+        leftovers = leftovers[:-1]
+    for path in [*leftovers, *store.glob(f".tmp-{name}-*")]:
+        shutil.rmtree(path, ignore_errors=True)
+
+
+def _stored_files(final: Path) -> dict[str, bytes]:
+    return {
+        str(p.relative_to(final)): p.read_bytes() for p in sorted(final.rglob("*")) if p.is_file()
+    }
+
+
+def write_dataset(dataset: Dataset, store: str | Path) -> WriteResult:
+    """Write a dataset into the store, atomically, unless identical bytes are there.
+
+    Args:
+        dataset: the dataset to store (validated on construction).
+        store: store root folder; created if missing.
+
+    Returns:
+        Whether files were written, the number of rows and the content digest.
+    """
+    store = Path(store)
+    store.mkdir(parents=True, exist_ok=True)
+    _recover(store, dataset.name)
+    files = encode(dataset)
+    wanted = {f"split={split}/{PART_FILE}": data for split, data in files.items()}
+    rows = sum(e.num_samples for e in dataset.experiments)
+    final = dataset_dir(store, dataset.name)
+    if final.is_dir() and _stored_files(final) == wanted:
+        return WriteResult("unchanged", rows, _digest(files))
+    token = uuid.uuid4().hex[:12]
+    tmp = store / f".tmp-{dataset.name}-{token}"
+    try:
+        for relative, data in wanted.items():
+            path = tmp / relative
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with open(path, "wb") as handle:
+                handle.write(data)
+                handle.flush()
+                os.fsync(handle.fileno())
+        if final.exists():
+            old = store / f".old-{dataset.name}-{token}"
+            os.rename(final, old)
+            os.rename(tmp, final)
+            shutil.rmtree(old)
+        else:
+            os.rename(tmp, final)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return WriteResult("written", rows, _digest(files))
+
+
+def list_datasets(store: str | Path) -> list[str]:
+    """Names of the datasets in the store, sorted."""
+    root = Path(store)
+    if not root.is_dir():
+        return []
+    return sorted(p.name.removeprefix("dataset=") for p in root.glob("dataset=*") if p.is_dir())
+
+
+def read_description(store: str | Path, name: str) -> dict[str, Any]:
+    """The JSON description stored with a dataset (channels, protocol, experiments).
+
+    Raises:
+        DataError: when the dataset is missing or its files carry no Deft metadata.
+    """
+    path = dataset_dir(Path(store), name) / "split=train" / PART_FILE
+    if not path.is_file():
+        known = ", ".join(list_datasets(store)) or "none"
+        raise DataError(path, f"no dataset '{name}' in store {store} (datasets: {known})")
+    try:
+        metadata = pq.read_schema(path).metadata or {}
+    except (OSError, pa.ArrowException) as error:
+        raise DataError(path, f"unreadable Parquet file: {error}") from error
+    if METADATA_KEY not in metadata:
+        raise DataError(path, "no Deft dataset metadata in the Parquet schema")
+    description: dict[str, Any] = json.loads(metadata[METADATA_KEY])
+    if description.get("format") != FORMAT:
+        raise DataError(path, f"unsupported format {description.get('format')!r}, expected {FORMAT}")
+    return description
+
+
+def _matrix(columns: list[np.ndarray], length: int) -> np.ndarray:
+    return np.column_stack(columns) if columns else np.empty((length, 0))
+
+
+def read_dataset(store: str | Path, name: str) -> Dataset:
+    """Load a dataset from the store.
+
+    Raises:
+        DataError: when the dataset is missing or its files are inconsistent.
+    """
+    description = read_description(store, name)
+    channels = [Channel(c["name"], c["role"], c["unit"]) for c in description["channels"]]
+    inputs = tuple(c for c in channels if c.role == "input")
+    outputs = tuple(c for c in channels if c.role == "output")
+    tables = {
+        split: pq.read_table(dataset_dir(Path(store), name) / f"split={split}" / PART_FILE)
+        for split in SPLITS
+    }
+    experiments = []
+    for meta in description["experiments"]:
+        table = tables[meta["split"]]
+        rows = np.flatnonzero(table.column("experiment").to_numpy(zero_copy_only=False) == meta["name"])
+
+        def column(col: str, rows: np.ndarray = rows, table: pa.Table = table) -> np.ndarray:
+            return table.column(col).to_numpy()[rows]
+
+        experiments.append(
+            Experiment(
+                name=meta["name"],
+                t=column("t"),
+                u=_matrix([column(c.column) for c in inputs], rows.size),
+                y=_matrix([column(c.column) for c in outputs], rows.size),
+                inputs=inputs,
+                outputs=outputs,
+                dt=float(description["dt"]),
+                split=meta["split"],
+                provenance=Provenance(meta["source"], meta["sha256"]),
+            )
+        )
+    protocol = Protocol(**description["protocol"])
+    return Dataset(
+        name=name,
+        experiments=tuple(experiments),
+        protocol=protocol,
+        description=description["description"],
+        info=dict(description["info"]),
+    )
