@@ -8,6 +8,12 @@ input of Table 3 and the noise-free output. The noise level of Table 3 is a
 standard deviation: the published realizations' noise has standard deviation
 0.27, 0.61, 0.066 and 0.18 for systems 1-4 against 0.29, 0.65, 0.07, 0.18.
 
+System 4 is Narendra & Parthasarathy's example with
+``f(u) = 0.6 sin(pi u) + 0.3 sin(3 pi u) + 0.1 sin(5 pi u)``: the thesis' Table 3
+as transcribed lacks the ``0.6 sin(pi u)`` term, but the published realization
+(identificationExample1.mat) satisfies the full equation to 1e-15 and not the
+shortened one; the tests check this.
+
 References:
     Doerr (2021), Table 3; Mattos et al. (2016), Narendra & Parthasarathy (1990).
 """
@@ -42,9 +48,13 @@ class SyntheticSystem:
     history_u: int = 1
 
     def simulate(self, u: Array) -> Array:
-        """Noise-free response from rest to the input ``u`` of shape ``(T,)``; returns ``(T,)``."""
+        """Noise-free response from rest to the input ``u`` of shape ``(T,)``; returns ``(T,)``.
+
+        The first ``history_y`` outputs are the rest state 0; the recursion starts
+        at ``t = history_y``, as in the published realizations.
+        """
         y = np.zeros(u.size)
-        for t in range(1, u.size):
+        for t in range(self.history_y, u.size):
             past = np.array([y[t - 1], y[t - 2] if t >= 2 else 0.0])
             y[t] = self.step(past, float(u[t - 1]))
         return y
@@ -86,9 +96,10 @@ SYSTEMS: dict[int, SyntheticSystem] = {
     ),
     4: SyntheticSystem(
         4,
-        "y_t = 0.6 y_{t-2} + 0.3 sin(3 pi u_{t-1}) + 0.1 sin(5 pi u_{t-1}) + 0.3 y_{t-1}",
-        lambda y, u: 0.6 * y[1] + 0.3 * np.sin(3 * np.pi * u) + 0.1 * np.sin(5 * np.pi * u)
-        + 0.3 * y[0],
+        "y_t = 0.3 y_{t-1} + 0.6 y_{t-2} + 0.6 sin(pi u_{t-1}) + 0.3 sin(3 pi u_{t-1})"
+        " + 0.1 sin(5 pi u_{t-1})",
+        lambda y, u: 0.3 * y[0] + 0.6 * y[1]
+        + 0.6 * np.sin(np.pi * u) + 0.3 * np.sin(3 * np.pi * u) + 0.1 * np.sin(5 * np.pi * u),
         _uniform(-1, 1), _sines(250), 500, 500, 0.18, history_y=2,
     ),
     5: SyntheticSystem(

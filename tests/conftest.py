@@ -1,0 +1,44 @@
+"""Shared fixtures: repository paths, the shared folder beside the project, small datasets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sysid.data import Channel, Dataset, Experiment, Protocol, Provenance
+
+REPO = Path(__file__).resolve().parents[1]
+RAW = REPO / "datasets" / "raw"
+CATALOG = REPO / "datasets" / "catalog.yaml"
+# ../shared holds data we may test against but never ship (e.g. GPL bags); optional.
+SHARED = REPO.parent / "shared"
+
+
+def make_experiment(
+    name: str = "train", split: str = "train", samples: int = 20, dt: float = 0.1, seed: int = 0
+) -> Experiment:
+    rng = np.random.default_rng(seed)
+    return Experiment(
+        name=name,
+        t=dt * np.arange(samples),
+        u=rng.standard_normal((samples, 2)),
+        y=rng.standard_normal((samples, 1)),
+        inputs=(Channel("force", "input", "N"), Channel("valve", "input", "a.u.")),
+        outputs=(Channel("angle", "output", "rad"),),
+        dt=dt,
+        split=split,  # type: ignore[arg-type]
+        provenance=Provenance("made-up.csv", "0" * 64),
+    )
+
+
+@pytest.fixture
+def small_dataset() -> Dataset:
+    return Dataset(
+        name="small",
+        experiments=(make_experiment(), make_experiment("test", "test", 10, seed=1)),
+        protocol=Protocol(history_u=2, history_y=3),
+        description="a made-up dataset",
+        info={"note": "test"},
+    )
