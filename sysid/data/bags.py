@@ -5,17 +5,20 @@ inside the message, and the unit::
 
     period: 0.02          # s; default: the largest per-channel median message interval
     max_gap: 0.1          # s; default: 5 periods. Longer gaps split experiments
-    clock: log            # log (bag receive time) or header (msg.header.stamp)
+    clock: log            # log (bag receive time) or header (each channel's stamp field)
     test_fraction: 0.0    # the last fraction of each experiment becomes test data
     history: {u: 2, y: 2} # NARX protocol L_u, L_y
     channels:
       u.v_cmd: {topic: /cmd_vel, field: linear.x, unit: m/s}
       y.elbow_angle: {topic: /joint_states, field: "position[2]", unit: rad}
-      y.base_x: {topic: /tf, field: "transforms[child_frame_id=base_link].transform.translation.x", unit: m}
+      y.base_x: {topic: /tf, field: "transforms[child_frame_id=base_link].transform.translation.x",
+                 stamp: "transforms[child_frame_id=base_link].header.stamp", unit: m}
 
 Field paths are attribute names joined by dots; ``name[i]`` indexes an array
 and ``name[key=value]`` picks the element whose ``key`` equals ``value``
-(messages without such an element give no sample for that channel).
+(messages without such an element give no sample for that channel). With
+``clock: header`` a channel's time is its ``stamp`` field (default
+``header.stamp``); messages without a header need an explicit ``stamp``.
 
 Resampling: grid points ``t_k = t_start + k * period`` from the latest first
 sample to the earliest last sample over all channels. Outputs (measurements)
@@ -44,7 +47,7 @@ from sysid.data.experiment import Channel, Dataset, Experiment, Protocol, Proven
 
 _SEGMENT = re.compile(r"^(?P<name>[A-Za-z_]\w*)(?:\[(?P<selector>[^\]]+)\])?$")
 _MAPPING_KEYS = {"period", "max_gap", "clock", "test_fraction", "history", "channels", "description"}
-_CHANNEL_KEYS = {"topic", "field", "unit"}
+_CHANNEL_KEYS = {"topic", "field", "unit", "stamp"}
 MIN_SAMPLES = 2
 
 
@@ -55,6 +58,8 @@ class ChannelSource:
     channel: Channel
     topic: str
     field: str
+    stamp: str = "header.stamp"
+    """Field path of the message time used with ``clock: header``."""
 
 
 @dataclass(frozen=True)
@@ -97,13 +102,15 @@ def load_mapping(path: str | Path) -> BagMapping:
     sources = []
     for column, spec in raw["channels"].items():
         if not isinstance(spec, dict) or {"topic", "field"} - set(spec) or set(spec) - _CHANNEL_KEYS:
-            raise DataError(path, f"channel '{column}' needs exactly the keys topic, field and unit")
+            raise DataError(
+                path, f"channel '{column}' needs the keys topic, field (and unit, stamp: optional)"
+            )
         channel = Channel.from_column(str(column), str(spec.get("unit", "a.u.")), str(path))
-        field_path = str(spec["field"])
-        for segment in field_path.split("."):
+        field_path, stamp_path = str(spec["field"]), str(spec.get("stamp", "header.stamp"))
+        for segment in (*field_path.split("."), *stamp_path.split(".")):
             if not _SEGMENT.match(segment):
                 raise DataError(path, f"channel '{column}': malformed field path '{field_path}'")
-        sources.append(ChannelSource(channel, str(spec["topic"]), field_path))
+        sources.append(ChannelSource(channel, str(spec["topic"]), field_path, stamp_path))
     if not any(s.channel.role == "output" for s in sources):
         raise DataError(path, "no output channel: name at least one channel 'y.<name>'")
     clock = raw.get("clock", "log")
@@ -131,14 +138,11 @@ class _FieldError(Exception):
     pass
 
 
-def resolve_field(message: Any, field_path: str) -> float | None:
-    """The numeric value at ``field_path`` in a deserialized message.
-
-    Returns:
-        The value, or ``None`` when a ``[key=value]`` selector matches no element.
+def _resolve(message: Any, field_path: str) -> Any:
+    """The value at ``field_path``, or ``None`` when a ``[key=value]`` selector matches nothing.
 
     Raises:
-        _FieldError: unknown attribute, index out of range, or a non-numeric value.
+        _FieldError: unknown attribute, index out of range, or a malformed selector.
     """
     value = message
     for segment in field_path.split("."):
@@ -152,6 +156,8 @@ def resolve_field(message: Any, field_path: str) -> float | None:
         selector = match["selector"]
         if selector is None:
             continue
+        if not hasattr(value, "__len__"):
+            raise _FieldError(f"'{match['name']}' is not an array; '[{selector}]' cannot apply")
         if "=" in selector:
             key, _, wanted = selector.partition("=")
             chosen = [e for e in value if str(getattr(e, key, None)) == wanted]
@@ -164,9 +170,33 @@ def resolve_field(message: Any, field_path: str) -> float | None:
             value = value[int(selector)]
         else:
             raise _FieldError(f"selector '[{selector}]' must be an index or key=value")
-    if isinstance(value, bool | int | float | np.number):
-        return float(value)
+    return value
+
+
+def resolve_field(message: Any, field_path: str) -> float | None:
+    """The numeric value at ``field_path`` in a deserialized message (``None``: no element).
+
+    Raises:
+        _FieldError: as :func:`_resolve`, or for a non-numeric value.
+    """
+    value = _resolve(message, field_path)
+    if value is None or isinstance(value, bool | int | float | np.number):
+        return None if value is None else float(value)
     raise _FieldError(f"value of type {type(value).__name__} is not numeric")
+
+
+def resolve_stamp(message: Any, stamp_path: str) -> int | None:
+    """A ``builtin_interfaces/Time`` at ``stamp_path`` in ns (``None``: no element).
+
+    Raises:
+        _FieldError: as :func:`_resolve`, or when the value is not a time stamp.
+    """
+    stamp = _resolve(message, stamp_path)
+    if stamp is None:
+        return None
+    if not (hasattr(stamp, "sec") and hasattr(stamp, "nanosec")):
+        raise _FieldError(f"'{stamp_path}' is not a time stamp (sec, nanosec)")
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 def bag_sha256(path: Path) -> str:
@@ -215,20 +245,16 @@ def read_channels(bag: Path, mapping: BagMapping, mapping_path: Path) -> tuple[
                     continue
                 try:
                     value = resolve_field(message, source.field)
+                    stamp = resolve_stamp(message, source.stamp) if mapping.clock == "header" else log_time
                 except _FieldError as error:
                     raise DataError(
                         bag,
-                        f"field '{source.field}' of channel '{source.channel.column}' on topic "
-                        f"'{source.topic}' ({connection.msgtype}): {error}",
+                        f"field '{source.field}' (stamp '{source.stamp}') of channel "
+                        f"'{source.channel.column}' on topic '{source.topic}' ({connection.msgtype}): {error}",
                     ) from error
-                if value is None:
+                if value is None or stamp is None:
                     continue
-                if mapping.clock == "header":
-                    stamp = getattr(getattr(message, "header", None), "stamp", None)
-                    if stamp is None:
-                        raise DataError(bag, f"clock 'header': topic '{source.topic}' has no header")
-                    log_time = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-                times[k].append(int(log_time))
+                times[k].append(int(stamp))
                 values[k].append(value)
     except DataError:
         raise
@@ -244,7 +270,7 @@ def read_channels(bag: Path, mapping: BagMapping, mapping_path: Path) -> tuple[
 
 
 def _check_channel(
-    bag: Path, source: ChannelSource, t: NDArray[np.float64], v: NDArray[np.float64], clock: str
+    bag: Path, source: ChannelSource, t: NDArray[np.int64], v: NDArray[np.float64], clock: str
 ) -> None:
     where = f"channel '{source.channel.column}' (topic '{source.topic}', clock '{clock}')"
     steps = np.diff(t)
@@ -260,37 +286,39 @@ def _check_channel(
 
 
 def resample(
-    times: list[NDArray[np.float64]],
+    times: list[NDArray[np.int64]],
     values: list[NDArray[np.float64]],
     hold: list[bool],
-    period: float,
-    max_gap: float,
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
-    """Put asynchronous channels on one uniform grid.
+    period: int,
+    max_gap: int,
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.bool_]]:
+    """Put asynchronous channels on one uniform grid, in integer nanoseconds.
+
+    Integer time makes "the last message at or before a grid point" exact when
+    the two coincide, as they do for topics published at the grid rate.
 
     Args:
-        times: per channel, message times in s, increasing, shape ``(N_c,)``.
+        times: per channel, message times in ns, increasing, shape ``(N_c,)``.
         values: per channel, values, shape ``(N_c,)``.
         hold: per channel, ``True`` for zero-order hold (commands), ``False`` for
             linear interpolation (measurements).
-        period: grid period in s.
-        max_gap: grid points inside a longer gap between messages are invalid.
+        period: grid period in ns.
+        max_gap: grid points inside a longer gap (ns) between messages are invalid.
 
     Returns:
-        Grid ``(K,)``, resampled values ``(K, C)`` and the valid-point mask ``(K,)``.
+        Grid ``(K,)`` in ns, resampled values ``(K, C)`` and the valid-point mask ``(K,)``.
     """
-    start = max(t[0] for t in times)
-    end = min(t[-1] for t in times)
-    count = int(np.floor((end - start) / period + 1e-9)) + 1 if end >= start else 0
-    grid = start + period * np.arange(count)
+    start = max(int(t[0]) for t in times)
+    end = min(int(t[-1]) for t in times)
+    count = (end - start) // period + 1 if end >= start else 0
+    grid = start + period * np.arange(count, dtype=np.int64)
     columns = np.empty((count, len(times)))
     valid = np.ones(count, dtype=bool)
     for c, (t, v) in enumerate(zip(times, values, strict=True)):
         last = np.clip(np.searchsorted(t, grid, side="right") - 1, 0, t.size - 1)
         nxt = np.minimum(last + 1, t.size - 1)
-        on_sample = np.isclose(t[last], grid, rtol=0, atol=1e-9)
-        valid &= on_sample | (t[nxt] - t[last] <= max_gap)
-        columns[:, c] = v[last] if hold[c] else np.interp(grid, t, v)
+        valid &= (t[last] == grid) | (t[nxt] - t[last] <= max_gap)
+        columns[:, c] = v[last] if hold[c] else np.interp(grid.astype(float), t.astype(float), v)
     return grid, columns, valid
 
 
@@ -316,17 +344,16 @@ def read_bag(bag: str | Path, mapping_path: str | Path, name: str, source: str |
     if not bag.exists():
         raise DataError(bag, "bag not found")
     times_ns, values, reference = read_channels(bag, mapping, mapping_path)
-    times = [t / 1e9 for t in times_ns]
-    for src, t, v in zip(mapping.channels, times, values, strict=True):
+    for src, t, v in zip(mapping.channels, times_ns, values, strict=True):
         _check_channel(bag, src, t, v, mapping.clock)
-    # Median intervals in whole nanoseconds, so a 50 Hz topic gives exactly 0.02 s.
-    medians = [round(float(np.median(np.diff(t)))) / 1e9 for t in times_ns if t.size > 1]
-    period = mapping.period or (max(medians) if medians else None)
-    if period is None:
+    medians = [round(float(np.median(np.diff(t)))) for t in times_ns if t.size > 1]
+    if mapping.period is None and not medians:
         raise DataError(bag, "one message per channel: give 'period' in the mapping")
-    max_gap = mapping.max_gap or 5 * period
+    period = round(mapping.period * 1e9) if mapping.period else max(medians)
+    max_gap = round(mapping.max_gap * 1e9) if mapping.max_gap else 5 * period
     hold = [s.channel.role == "input" for s in mapping.channels]
-    grid, columns, valid = resample(times, values, hold, period, max_gap)
+    grid_ns, columns, valid = resample(times_ns, values, hold, period, max_gap)
+    grid = grid_ns / 1e9
     runs = [(a, b) for a, b in _runs(valid) if b - a >= MIN_SAMPLES]
     if not runs:
         raise DataError(bag, f"no stretch of {MIN_SAMPLES}+ samples where all channels have data")
@@ -345,12 +372,12 @@ def read_bag(bag: str | Path, mapping_path: str | Path, name: str, source: str |
             experiments.append(
                 Experiment(
                     name=f"seg{k}{suffix}", t=grid[lo:hi], u=columns[lo:hi, u_cols],
-                    y=columns[lo:hi, y_cols], inputs=inputs, outputs=outputs, dt=period,
+                    y=columns[lo:hi, y_cols], inputs=inputs, outputs=outputs, dt=period / 1e9,
                     split=split, provenance=provenance,  # type: ignore[arg-type]
                 )
             )
     info = {
-        "bag_start_ns": str(reference), "clock": mapping.clock, "max_gap_s": repr(max_gap),
+        "bag_start_ns": str(reference), "clock": mapping.clock, "max_gap_s": repr(max_gap / 1e9),
         "mapping": mapping_path.name, "dropped_grid_points": str(int((~valid).sum())),
     }
     return Dataset(
