@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from pipelines.config import CATALOG, DEFAULT_STORE, RAW_DATA, apply_prefect_defaults
-from sysid.data import DataError, load_catalog, list_datasets
+from sysid.data import DataError, list_datasets, load_catalog
 from sysid.data.store import read_description
 
-app = typer.Typer(help="Deft: system identification and data-efficient RL workbench.", no_args_is_help=True)
+app = typer.Typer(
+    help="Deft: system identification and data-efficient RL workbench.", no_args_is_help=True
+)
 datasets_app = typer.Typer(help="Inspect the datasets in a Parquet store.", no_args_is_help=True)
 app.add_typer(datasets_app, name="datasets")
 console = Console()
@@ -23,7 +25,7 @@ StoreOption = Annotated[Path, typer.Option("--store", help="Parquet store folder
 
 
 def _fail(error: Exception) -> None:
-    errors.print(f"[bold red]error:[/] {error}", highlight=False, markup=True)
+    errors.print(f"[bold red]error:[/] {escape(str(error))}", highlight=False, soft_wrap=True)
     raise typer.Exit(1)
 
 
@@ -32,8 +34,14 @@ def _split_list(text: str | None) -> list[str]:
 
 
 def _csv_entry(
-    path: Path, inputs: list[str], outputs: list[str], dt: float, units: list[str],
-    time: str | None, test_fraction: float, history: int,
+    path: Path,
+    inputs: list[str],
+    outputs: list[str],
+    dt: float,
+    units: list[str],
+    time: str | None,
+    test_fraction: float,
+    history: int,
 ) -> dict[str, Any]:
     unit_of = {}
     for item in units:
@@ -42,12 +50,18 @@ def _csv_entry(
             raise typer.BadParameter(f"'{item}' is not COLUMN=UNIT", param_hint="--units")
         unit_of[column] = unit
     if unknown := set(unit_of) - set(inputs) - set(outputs):
-        raise typer.BadParameter(f"units for unknown columns {sorted(unknown)}", param_hint="--units")
+        raise typer.BadParameter(
+            f"units for unknown columns {sorted(unknown)}", param_hint="--units"
+        )
     channels = {f"u.{c}": {"column": c, "unit": unit_of.get(c, "a.u.")} for c in inputs}
     channels |= {f"y.{c}": {"column": c, "unit": unit_of.get(c, "a.u.")} for c in outputs}
     entry: dict[str, Any] = {
-        "file": str(path), "channels": channels, "dt": dt, "split": {"test_fraction": test_fraction},
-        "history": {"u": history, "y": history}, "description": f"{path.name} (deft ingest --csv)",
+        "file": str(path),
+        "channels": channels,
+        "dt": dt,
+        "split": {"test_fraction": test_fraction},
+        "history": {"u": history, "y": history},
+        "description": f"{path.name} (deft ingest --csv)",
     }
     if time:
         entry["time"] = time
@@ -77,14 +91,24 @@ def ingest_command(
     all_: Annotated[bool, typer.Option("--all", help="Ingest every catalog entry.")] = False,
     store: StoreOption = DEFAULT_STORE,
     catalog: Annotated[Path, typer.Option(help="Catalog file.")] = CATALOG,
-    bag: Annotated[Path | None, typer.Option(help="ROS1 .bag, ROS2 .mcap or ROS2 bag folder.")] = None,
-    mapping: Annotated[Path | None, typer.Option(help="Topic/field mapping YAML for --bag.")] = None,
+    bag: Annotated[
+        Path | None, typer.Option(help="ROS1 .bag, ROS2 .mcap or ROS2 bag folder.")
+    ] = None,
+    mapping: Annotated[
+        Path | None, typer.Option(help="Topic/field mapping YAML for --bag.")
+    ] = None,
     csv: Annotated[Path | None, typer.Option(help="CSV file with one column per channel.")] = None,
-    inputs: Annotated[str | None, typer.Option(help="--csv input columns, comma-separated.")] = None,
-    outputs: Annotated[str | None, typer.Option(help="--csv output columns, comma-separated.")] = None,
+    inputs: Annotated[
+        str | None, typer.Option(help="--csv input columns, comma-separated.")
+    ] = None,
+    outputs: Annotated[
+        str | None, typer.Option(help="--csv output columns, comma-separated.")
+    ] = None,
     dt: Annotated[float | None, typer.Option(help="--csv sampling period in seconds.")] = None,
     units: Annotated[str | None, typer.Option(help="--csv units, e.g. 'volt=V,temp=degC'.")] = None,
-    time: Annotated[str | None, typer.Option(help="--csv time column (s), checked against --dt.")] = None,
+    time: Annotated[
+        str | None, typer.Option(help="--csv time column (s), checked against --dt.")
+    ] = None,
     test_fraction: Annotated[float, typer.Option(help="--csv: last fraction as test data.")] = 0.0,
     history: Annotated[int, typer.Option(help="--csv NARX history L_u = L_y.")] = 2,
     name: Annotated[str | None, typer.Option(help="Dataset name for --bag or --csv.")] = None,
@@ -104,8 +128,18 @@ def ingest_command(
             assert csv is not None
             if dt is None or not outputs:
                 raise typer.BadParameter("--csv needs --outputs and --dt (and usually --inputs)")
-            entries = {name: _csv_entry(csv.absolute(), _split_list(inputs), _split_list(outputs), dt,
-                                        _split_list(units), time, test_fraction, history)}
+            entries = {
+                name: _csv_entry(
+                    csv.absolute(),
+                    _split_list(inputs),
+                    _split_list(outputs),
+                    dt,
+                    _split_list(units),
+                    time,
+                    test_fraction,
+                    history,
+                )
+            }
     else:
         try:
             known = load_catalog(catalog)
@@ -134,15 +168,19 @@ def datasets_list(store: StoreOption = DEFAULT_STORE) -> None:
 
 @datasets_app.command("show")
 def datasets_show(name: str, store: StoreOption = DEFAULT_STORE) -> None:
-    """Channels with units, samples per split, period, experiments with source and sha256."""
-    from pipelines.tables import dataset_detail
+    """Channels with units, samples per split, period, experiments, source and sha256."""
+    from pipelines.tables import dataset_detail, dataset_summary, sources
 
     try:
         description = read_description(store, name)
     except DataError as error:
         _fail(error)
+    for line in dataset_summary(description):
+        console.print(line, soft_wrap=True, highlight=False, markup=False)
     for table in dataset_detail(description):
         console.print(table)
+    for line in sources(description):
+        console.print(line, soft_wrap=True, highlight=False, markup=False)
 
 
 @app.command("demo")
@@ -162,4 +200,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()

@@ -33,7 +33,9 @@ class IngestFailed(Exception):
 
     def __init__(self, manifest: list[ManifestRow]) -> None:
         self.manifest = manifest
-        failures = [f"  {row['dataset']}: {row['error']}" for row in manifest if row["status"] == "failed"]
+        failures = [
+            f"  {row['dataset']}: {row['error']}" for row in manifest if row["status"] == "failed"
+        ]
         super().__init__("ingest failed for:\n" + "\n".join(failures))
 
     def __reduce__(self) -> tuple[type[IngestFailed], tuple[list[ManifestRow]]]:
@@ -63,7 +65,9 @@ def ingest_dataset(name: str, entry: dict[str, Any], raw_root: str, store: str) 
     """Build one dataset from its entry and write it to the store."""
     dataset = build_dataset(name, entry, raw_root)
     result = write_dataset(dataset, store)
-    return ManifestRow(dataset=name, rows=result.rows, sha256=result.sha256, status=result.status, error="")
+    return ManifestRow(
+        dataset=name, rows=result.rows, sha256=result.sha256, status=result.status, error=""
+    )
 
 
 @flow(name="ingest")
@@ -82,7 +86,9 @@ def ingest(entries: dict[str, dict[str, Any]], store: str, raw_root: str) -> lis
         IngestFailed: after all tasks ran, when any dataset failed.
     """
     store, raw_root = str(Path(store)), str(Path(raw_root))
-    futures = {name: ingest_dataset.submit(name, entry, raw_root, store) for name, entry in entries.items()}
+    futures = {
+        name: ingest_dataset.submit(name, entry, raw_root, store) for name, entry in entries.items()
+    }
     manifest: list[ManifestRow] = []
     for name, future in futures.items():
         future.wait()
@@ -90,7 +96,9 @@ def ingest(entries: dict[str, dict[str, Any]], store: str, raw_root: str) -> lis
             manifest.append(future.result())
         else:
             error = future.state.result(raise_on_failure=False)
-            manifest.append(ManifestRow(dataset=name, rows=0, sha256="", status="failed", error=str(error)))
+            manifest.append(
+                ManifestRow(dataset=name, rows=0, sha256="", status="failed", error=str(error))
+            )
     if any(row["status"] == "failed" for row in manifest):
         raise IngestFailed(manifest)
     return manifest

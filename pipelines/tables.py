@@ -23,10 +23,23 @@ def _period(description: dict[str, Any]) -> str:
 def datasets_table(descriptions: Sequence[dict[str, Any]]) -> Table:
     """One row per dataset: experiments, samples per split, channels, period."""
     table = Table(title="Datasets")
-    for header in ("dataset", "experiments", "train", "test", "inputs", "outputs", "period", "description"):
-        table.add_column(header, justify="right" if header in ("experiments", "train", "test") else "left")
+    for header in (
+        "dataset",
+        "experiments",
+        "train",
+        "test",
+        "inputs",
+        "outputs",
+        "period",
+        "description",
+    ):
+        table.add_column(
+            header, justify="right" if header in ("experiments", "train", "test") else "left"
+        )
     for d in descriptions:
-        channels = {role: [c for c in d["channels"] if c["role"] == role] for role in ("input", "output")}
+        channels = {
+            role: [c for c in d["channels"] if c["role"] == role] for role in ("input", "output")
+        }
         table.add_row(
             d["dataset"],
             str(len(d["experiments"])),
@@ -40,31 +53,50 @@ def datasets_table(descriptions: Sequence[dict[str, Any]]) -> Table:
     return table
 
 
-def dataset_detail(description: dict[str, Any]) -> list[Table]:
-    """Channels with units and training statistics; experiments with provenance."""
+def dataset_summary(description: dict[str, Any]) -> list[str]:
+    """Header lines of ``deft datasets show``: what, period, protocol, samples per split."""
     d = description
     protocol = d["protocol"]
-    channels = Table(
-        title=f"{d['dataset']}: {d['description']}\nperiod {_period(d)}, "
-        f"NARX history L_u={protocol['history_u']}, L_y={protocol['history_y']}"
-    )
+    return [
+        f"{d['dataset']}: {d['description']}",
+        f"period {_period(d)}; NARX history "
+        f"L_u={protocol['history_u']}, L_y={protocol['history_y']}",
+        f"{len(d['experiments'])} experiments: {_samples(d, 'train')} train, "
+        f"{_samples(d, 'test')} test samples",
+    ]
+
+
+def dataset_detail(description: dict[str, Any]) -> list[Table]:
+    """Channels with units and training statistics, experiments, free-form info."""
+    d = description
+    channels = Table(title="channels")
     for header in ("column", "role", "unit", "train mean", "train std"):
         channels.add_column(header)
     for c in d["channels"]:
         stats = d["normalization"][c["column"]]
-        channels.add_row(c["column"], c["role"], c["unit"], f"{stats['mean']:.6g}", f"{stats['std']:.6g}")
-    experiments = Table(title=f"{len(d['experiments'])} experiments: "
-                        f"{_samples(d, 'train')} train, {_samples(d, 'test')} test samples")
-    for header in ("experiment", "split", "samples", "source", "sha256"):
-        experiments.add_column(header, overflow="fold")
+        channels.add_row(
+            c["column"], c["role"], c["unit"], f"{stats['mean']:.6g}", f"{stats['std']:.6g}"
+        )
+    experiments = Table(title="experiments")
+    for header in ("experiment", "split", "samples"):
+        experiments.add_column(header)
     for e in d["experiments"]:
-        experiments.add_row(e["name"], e["split"], str(e["samples"]), e["source"], e["sha256"])
+        experiments.add_row(e["name"], e["split"], str(e["samples"]))
     info = Table(title="info")
     info.add_column("key")
     info.add_column("value")
     for key, value in sorted(d["info"].items()):
         info.add_row(key, value)
     return [channels, experiments, info]
+
+
+def sources(description: dict[str, Any]) -> list[str]:
+    """One line per distinct source: file (or generator), sha256, number of experiments."""
+    counts: dict[tuple[str, str], int] = {}
+    for e in description["experiments"]:
+        key = (e["source"], e["sha256"])
+        counts[key] = counts.get(key, 0) + 1
+    return [f"source {src}  sha256 {sha}  ({n} experiments)" for (src, sha), n in counts.items()]
 
 
 def manifest_table(manifest: Sequence[ManifestRow]) -> Table:

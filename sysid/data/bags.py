@@ -43,10 +43,18 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 from sysid.data.errors import DataError
-from sysid.data.experiment import Channel, Dataset, Experiment, Protocol, Provenance
+from sysid.data.experiment import Channel, Dataset, Experiment, Protocol, Provenance, Split
 
 _SEGMENT = re.compile(r"^(?P<name>[A-Za-z_]\w*)(?:\[(?P<selector>[^\]]+)\])?$")
-_MAPPING_KEYS = {"period", "max_gap", "clock", "test_fraction", "history", "channels", "description"}
+_MAPPING_KEYS = {
+    "period",
+    "max_gap",
+    "clock",
+    "test_fraction",
+    "history",
+    "channels",
+    "description",
+}
 _CHANNEL_KEYS = {"topic", "field", "unit", "stamp"}
 MIN_SAMPLES = 2
 
@@ -95,13 +103,23 @@ def load_mapping(path: str | Path) -> BagMapping:
         raw = yaml.safe_load(path.read_text())
     except yaml.YAMLError as error:
         raise DataError(path, f"invalid YAML: {error}") from error
-    if not isinstance(raw, dict) or not isinstance(raw.get("channels"), dict) or not raw["channels"]:
-        raise DataError(path, "a mapping needs a 'channels' table: {u.NAME|y.NAME: {topic, field, unit}}")
+    if (
+        not isinstance(raw, dict)
+        or not isinstance(raw.get("channels"), dict)
+        or not raw["channels"]
+    ):
+        raise DataError(
+            path, "a mapping needs a 'channels' table: {u.NAME|y.NAME: {topic, field, unit}}"
+        )
     if unknown := set(raw) - _MAPPING_KEYS:
         raise DataError(path, f"unknown keys {sorted(unknown)} (known: {sorted(_MAPPING_KEYS)})")
     sources = []
     for column, spec in raw["channels"].items():
-        if not isinstance(spec, dict) or {"topic", "field"} - set(spec) or set(spec) - _CHANNEL_KEYS:
+        if (
+            not isinstance(spec, dict)
+            or {"topic", "field"} - set(spec)
+            or set(spec) - _CHANNEL_KEYS
+        ):
             raise DataError(
                 path, f"channel '{column}' needs the keys topic, field (and unit, stamp: optional)"
             )
@@ -166,7 +184,9 @@ def _resolve(message: Any, field_path: str) -> Any:
             value = chosen[0]
         elif selector.isdigit():
             if int(selector) >= len(value):
-                raise _FieldError(f"index {selector} out of range in '{segment}' (length {len(value)})")
+                raise _FieldError(
+                    f"index {selector} out of range in '{segment}' (length {len(value)})"
+                )
             value = value[int(selector)]
         else:
             raise _FieldError(f"selector '[{selector}]' must be an index or key=value")
@@ -210,9 +230,9 @@ def bag_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def read_channels(bag: Path, mapping: BagMapping, mapping_path: Path) -> tuple[
-    list[NDArray[np.int64]], list[NDArray[np.float64]], int
-]:
+def read_channels(
+    bag: Path, mapping: BagMapping, mapping_path: Path
+) -> tuple[list[NDArray[np.int64]], list[NDArray[np.float64]], int]:
     """Samples of every mapped channel.
 
     Returns:
@@ -245,12 +265,17 @@ def read_channels(bag: Path, mapping: BagMapping, mapping_path: Path) -> tuple[
                     continue
                 try:
                     value = resolve_field(message, source.field)
-                    stamp = resolve_stamp(message, source.stamp) if mapping.clock == "header" else log_time
+                    stamp = (
+                        resolve_stamp(message, source.stamp)
+                        if mapping.clock == "header"
+                        else log_time
+                    )
                 except _FieldError as error:
                     raise DataError(
                         bag,
                         f"field '{source.field}' (stamp '{source.stamp}') of channel "
-                        f"'{source.channel.column}' on topic '{source.topic}' ({connection.msgtype}): {error}",
+                        f"'{source.channel.column}' on topic '{source.topic}' "
+                        f"({connection.msgtype}): {error}",
                     ) from error
                 if value is None or stamp is None:
                     continue
@@ -259,14 +284,22 @@ def read_channels(bag: Path, mapping: BagMapping, mapping_path: Path) -> tuple[
     except DataError:
         raise
     except Exception as error:
-        raise DataError(bag, f"cannot read messages (truncated or corrupt bag?): {error}") from error
+        raise DataError(
+            bag, f"cannot read messages (truncated or corrupt bag?): {error}"
+        ) from error
     finally:
         reader.close()
     for k, source in enumerate(mapping.channels):
         if not times[k]:
-            raise DataError(bag, f"no samples for channel '{source.channel.column}' on '{source.topic}'")
+            raise DataError(
+                bag, f"no samples for channel '{source.channel.column}' on '{source.topic}'"
+            )
     reference = min(t[0] for t in times)
-    return [np.asarray(t, np.int64) - reference for t in times], [np.asarray(v) for v in values], reference
+    return (
+        [np.asarray(t, np.int64) - reference for t in times],
+        [np.asarray(v) for v in values],
+        reference,
+    )
 
 
 def _check_channel(
@@ -327,7 +360,9 @@ def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
     return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
 
-def read_bag(bag: str | Path, mapping_path: str | Path, name: str, source: str | None = None) -> Dataset:
+def read_bag(
+    bag: str | Path, mapping_path: str | Path, name: str, source: str | None = None
+) -> Dataset:
     """Read a ROS1 or ROS2 (sqlite3, mcap) bag into a dataset through a mapping file.
 
     Args:
@@ -366,22 +401,37 @@ def read_bag(bag: str | Path, mapping_path: str | Path, name: str, source: str |
     experiments = []
     for k, (a, b) in enumerate(runs):
         n_test = round(mapping.test_fraction * (b - a))
-        for split, lo, hi, suffix in (("train", a, b - n_test, ""), ("test", b - n_test, b, "-test")):
+        parts: tuple[tuple[Split, int, int, str], ...] = (
+            ("train", a, b - n_test, ""),
+            ("test", b - n_test, b, "-test"),
+        )
+        for split, lo, hi, suffix in parts:
             if hi - lo < MIN_SAMPLES:
                 continue
             experiments.append(
                 Experiment(
-                    name=f"seg{k}{suffix}", t=grid[lo:hi], u=columns[lo:hi, u_cols],
-                    y=columns[lo:hi, y_cols], inputs=inputs, outputs=outputs, dt=period / 1e9,
-                    split=split, provenance=provenance,  # type: ignore[arg-type]
+                    name=f"seg{k}{suffix}",
+                    t=grid[lo:hi],
+                    u=columns[lo:hi, u_cols],
+                    y=columns[lo:hi, y_cols],
+                    inputs=inputs,
+                    outputs=outputs,
+                    dt=period / 1e9,
+                    split=split,
+                    provenance=provenance,
                 )
             )
     info = {
-        "bag_start_ns": str(reference), "clock": mapping.clock, "max_gap_s": repr(max_gap / 1e9),
-        "mapping": mapping_path.name, "dropped_grid_points": str(int((~valid).sum())),
+        "bag_start_ns": str(reference),
+        "clock": mapping.clock,
+        "max_gap_s": repr(max_gap / 1e9),
+        "mapping": mapping_path.name,
+        "dropped_grid_points": str(int((~valid).sum())),
     }
     return Dataset(
-        name=name, experiments=tuple(experiments),
+        name=name,
+        experiments=tuple(experiments),
         protocol=Protocol(history_u=mapping.history_u, history_y=mapping.history_y),
-        description=mapping.description or f"ROS bag {bag.name}", info=info,
+        description=mapping.description or f"ROS bag {bag.name}",
+        info=info,
     )

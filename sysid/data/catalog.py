@@ -29,13 +29,29 @@ import yaml
 
 from sysid.data.bags import read_bag
 from sysid.data.errors import DataError
-from sysid.data.experiment import Channel, Dataset, Experiment, Protocol, Provenance, Split
+from sysid.data.experiment import (
+    Channel,
+    Dataset,
+    Experiment,
+    Protocol,
+    Provenance,
+    Split,
+)
 from sysid.data.raw import ColumnRef, read_columns, sha256_file
 from sysid.data.synthetic import SYSTEMS, generate
 
 _KEYS = {
-    "description", "file", "bag", "mapping", "synthetic", "channels", "dt", "split",
-    "history", "time", "period_known",
+    "description",
+    "file",
+    "bag",
+    "mapping",
+    "synthetic",
+    "channels",
+    "dt",
+    "split",
+    "history",
+    "time",
+    "period_known",
 }
 
 
@@ -83,7 +99,9 @@ def _resolve(raw_root: Path, relative: str, expected: dict[str, str]) -> tuple[P
         actual = sha256_file(path)
         if actual != expected[relative]:
             raise DataError(
-                path, f"sha256 {actual} differs from provenance.yaml ({expected[relative]}): corrupt copy?"
+                path,
+                f"sha256 {actual} differs from provenance.yaml ({expected[relative]}): "
+                "corrupt copy?",
             )
     return path, relative
 
@@ -91,7 +109,9 @@ def _resolve(raw_root: Path, relative: str, expected: dict[str, str]) -> tuple[P
 def _protocol(entry: dict[str, Any], default_u: int, default_y: int, source: str) -> Protocol:
     history = entry.get("history", {})
     try:
-        return Protocol(history_u=int(history.get("u", default_u)), history_y=int(history.get("y", default_y)))
+        return Protocol(
+            history_u=int(history.get("u", default_u)), history_y=int(history.get("y", default_y))
+        )
     except (ValueError, AttributeError) as error:
         raise DataError(source, f"bad history {history!r}: {error}") from error
 
@@ -104,7 +124,9 @@ def _channels(entry: dict[str, Any], source: str) -> list[tuple[Channel, dict[st
     for column, spec in specs.items():
         if not isinstance(spec, dict) or "column" not in spec:
             raise DataError(source, f"channel '{column}' needs a 'column' reference")
-        channels.append((Channel.from_column(str(column), str(spec.get("unit", "a.u.")), source), spec))
+        channels.append(
+            (Channel.from_column(str(column), str(spec.get("unit", "a.u.")), source), spec)
+        )
     if not any(c.role == "output" for c, _ in channels):
         raise DataError(source, "no output channel: name at least one channel 'y.<name>'")
     # Inputs before outputs: the column order of an experiment's matrix.
@@ -122,7 +144,9 @@ def _segments(split: Any, rows: int, source: str) -> list[tuple[str, Split, int,
         count = len(edges) - 1
         n_train, n_test = int(split["train"]), int(split["test"])
         if n_train + n_test != count:
-            raise DataError(source, f"split {n_train}+{n_test} experiments, but the file holds {count}")
+            raise DataError(
+                source, f"split {n_train}+{n_test} experiments, but the file holds {count}"
+            )
         return [
             (f"exp{k + 1:02d}", "train" if k < n_train else "test", edges[k], edges[k + 1], True)
             for k in range(count)
@@ -135,14 +159,18 @@ def _segments(split: Any, rows: int, source: str) -> list[tuple[str, Split, int,
         split = {"train": rows - n_test, "test": n_test}
     n_train, n_test = int(split.get("train", 0)), int(split.get("test", 0))
     if n_train + n_test != rows or n_train < 1:
-        raise DataError(source, f"split {n_train} train + {n_test} test samples, but the file has {rows}")
+        raise DataError(
+            source, f"split {n_train} train + {n_test} test samples, but the file has {rows}"
+        )
     segments: list[tuple[str, Split, int, int, bool]] = [("train", "train", 0, n_train, False)]
     if n_test:
         segments.append(("test", "test", n_train, rows, False))
     return segments
 
 
-def _file_dataset(name: str, entry: dict[str, Any], raw_root: Path, expected: dict[str, str]) -> Dataset:
+def _file_dataset(
+    name: str, entry: dict[str, Any], raw_root: Path, expected: dict[str, str]
+) -> Dataset:
     path, source = _resolve(raw_root, str(entry["file"]), expected)
     channels = _channels(entry, str(path))
     if "dt" not in entry:
@@ -178,15 +206,24 @@ def _file_dataset(name: str, entry: dict[str, Any], raw_root: Path, expected: di
             n_u = len(inputs)
             experiments.append(
                 Experiment(
-                    name=exp_name, t=t, u=matrix[lo:hi, :n_u], y=matrix[lo:hi, n_u:],
-                    inputs=inputs, outputs=outputs, dt=dt, split=split,
+                    name=exp_name,
+                    t=t,
+                    u=matrix[lo:hi, :n_u],
+                    y=matrix[lo:hi, n_u:],
+                    inputs=inputs,
+                    outputs=outputs,
+                    dt=dt,
+                    split=split,
                     provenance=Provenance(source, sha256),
                 )
             )
     info = {"period_known": str(bool(entry.get("period_known", True))).lower()}
     return Dataset(
-        name=name, experiments=tuple(experiments), protocol=_protocol(entry, 2, 2, str(path)),
-        description=str(entry.get("description", "")), info=info,
+        name=name,
+        experiments=tuple(experiments),
+        protocol=_protocol(entry, 2, 2, str(path)),
+        description=str(entry.get("description", "")),
+        info=info,
     )
 
 
@@ -196,20 +233,34 @@ def _synthetic_dataset(name: str, entry: dict[str, Any]) -> Dataset:
         raise DataError(f"catalog entry '{name}'", "synthetic needs {system: 1..5, seed: INT}")
     number, seed = int(spec["system"]), int(spec["seed"])
     if number not in SYSTEMS:
-        raise DataError(f"catalog entry '{name}'", f"synthetic system {number} not in {sorted(SYSTEMS)}")
+        raise DataError(
+            f"catalog entry '{name}'", f"synthetic system {number} not in {sorted(SYSTEMS)}"
+        )
     system = SYSTEMS[number]
     data = generate(number, seed)
     inputs, outputs = (Channel("u", "input", "a.u."),), (Channel("y", "output", "a.u."),)
     provenance = Provenance(f"generated: Table 3 system {number}, seed {seed}", data.spec_sha256)
+    recordings: tuple[tuple[Split, np.ndarray, np.ndarray], ...] = (
+        ("train", data.u_train, data.y_train),
+        ("test", data.u_test, data.y_test),
+    )
     experiments = tuple(
         Experiment(
-            name=split, t=np.arange(u.size, dtype=np.float64), u=u[:, None], y=y[:, None],
-            inputs=inputs, outputs=outputs, dt=1.0, split=split, provenance=provenance,
+            name=split,
+            t=np.arange(u.size, dtype=np.float64),
+            u=u[:, None],
+            y=y[:, None],
+            inputs=inputs,
+            outputs=outputs,
+            dt=1.0,
+            split=split,
+            provenance=provenance,
         )
-        for split, u, y in (("train", data.u_train, data.y_train), ("test", data.u_test, data.y_test))
+        for split, u, y in recordings
     )
     return Dataset(
-        name=name, experiments=experiments,
+        name=name,
+        experiments=experiments,
         protocol=_protocol(entry, system.history_u, system.history_y, name),
         description=str(entry.get("description", system.equation)),
         info={"period_known": "false", "seed": str(seed), "equation": system.equation},

@@ -53,7 +53,8 @@ class Channel:
         roles = {v: k for k, v in ROLE_PREFIX.items()}
         if prefix not in roles or not name:
             raise DataError(
-                source, f"channel '{column}' must be named 'u.<name>' (input) or 'y.<name>' (output)"
+                source,
+                f"channel '{column}' must be named 'u.<name>' (input) or 'y.<name>' (output)",
             )
         return cls(name=name, role=roles[prefix], unit=unit)
 
@@ -68,7 +69,9 @@ class Provenance:
     """sha256 of the source file, or of the canonical generator specification."""
 
 
-def _as_matrix(values: NDArray[np.float64], width: int, what: str, source: str) -> NDArray[np.float64]:
+def _as_matrix(
+    values: NDArray[np.float64], width: int, what: str, source: str
+) -> NDArray[np.float64]:
     array = np.asarray(values, dtype=np.float64)
     if array.ndim != 2 or array.shape[1] != width:
         raise DataError(source, f"{what} has shape {array.shape}, expected (T, {width})")
@@ -133,11 +136,14 @@ class Experiment:
         if (steps <= 0).any():
             k = int(np.argmax(steps <= 0))
             kind = "duplicate" if steps[k] == 0 else "non-monotonic"
-            raise DataError(source, f"{kind} timestamps at samples {k} and {k + 1} ({t[k]}, {t[k + 1]})")
+            raise DataError(
+                source, f"{kind} timestamps at samples {k} and {k + 1} ({t[k]}, {t[k + 1]})"
+            )
         if steps.size and not np.allclose(steps, self.dt, rtol=GRID_RTOL, atol=0):
             k = int(np.argmax(~np.isclose(steps, self.dt, rtol=GRID_RTOL, atol=0)))
             raise DataError(
-                source, f"time grid is not uniform with period {self.dt} s: step {k} is {steps[k]} s"
+                source,
+                f"time grid is not uniform with period {self.dt} s: step {k} is {steps[k]} s",
             )
         columns = [c.column for c in (*self.inputs, *self.outputs)]
         if len(set(columns)) != len(columns):
@@ -169,7 +175,8 @@ class Protocol:
     def __post_init__(self) -> None:
         if self.history_u < 0 or self.history_y < 1:
             raise ValueError(
-                f"history lengths must be L_u >= 0 and L_y >= 1, got {self.history_u}, {self.history_y}"
+                "history lengths must be L_u >= 0 and L_y >= 1, "
+                f"got {self.history_u}, {self.history_y}"
             )
 
 
@@ -218,7 +225,9 @@ class Dataset:
     def __post_init__(self) -> None:
         source = f"dataset '{self.name}'"
         if not self.name or "/" in self.name or "=" in self.name or self.name.startswith("."):
-            raise DataError(source, "a dataset name must be non-empty without '/', '=' or leading '.'")
+            raise DataError(
+                source, "a dataset name must be non-empty without '/', '=' or leading '.'"
+            )
         if not self.experiments:
             raise DataError(source, "no experiments")
         first = self.experiments[0]

@@ -65,10 +65,14 @@ def _mat_column(variables: dict[str, Any], ref: ColumnRef, path: Path) -> np.nda
 def _table_column(frame: pd.DataFrame, ref: ColumnRef, path: Path) -> np.ndarray:
     if isinstance(ref, int):
         if not 0 <= ref < frame.shape[1]:
-            raise DataError(path, f"column index {ref} out of range (table has {frame.shape[1]} columns)")
+            raise DataError(
+                path, f"column index {ref} out of range (table has {frame.shape[1]} columns)"
+            )
         return _numeric(frame.iloc[:, ref].to_numpy(), path, ref)
     if ref not in frame.columns:
-        raise DataError(path, f"column '{ref}' not found (columns: {', '.join(map(str, frame.columns))})")
+        raise DataError(
+            path, f"column '{ref}' not found (columns: {', '.join(map(str, frame.columns))})"
+        )
     return _numeric(frame[ref].to_numpy(), path, ref)
 
 

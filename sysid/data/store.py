@@ -79,7 +79,10 @@ def _description(dataset: Dataset) -> dict[str, Any]:
             {"column": c.column, "name": c.name, "role": c.role, "unit": c.unit}
             for c in dataset.inputs + dataset.outputs
         ],
-        "protocol": {"history_u": dataset.protocol.history_u, "history_y": dataset.protocol.history_y},
+        "protocol": {
+            "history_u": dataset.protocol.history_u,
+            "history_y": dataset.protocol.history_y,
+        },
         "normalization": stats,
         "experiments": [
             {
@@ -97,7 +100,10 @@ def _description(dataset: Dataset) -> dict[str, Any]:
 
 def _split_table(dataset: Dataset, split: Split, description: dict[str, Any]) -> pa.Table:
     experiments = dataset.split(split)
-    fields = [pa.field("experiment", pa.string()), pa.field("t", pa.float64(), metadata={"unit": "s"})]
+    fields = [
+        pa.field("experiment", pa.string()),
+        pa.field("t", pa.float64(), metadata={"unit": "s"}),
+    ]
     fields += [
         pa.field(c.column, pa.float64(), metadata={"unit": c.unit, "role": c.role})
         for c in dataset.inputs + dataset.outputs
@@ -217,7 +223,9 @@ def read_description(store: str | Path, name: str) -> dict[str, Any]:
         raise DataError(path, "no Deft dataset metadata in the Parquet schema")
     description: dict[str, Any] = json.loads(metadata[METADATA_KEY])
     if description.get("format") != FORMAT:
-        raise DataError(path, f"unsupported format {description.get('format')!r}, expected {FORMAT}")
+        raise DataError(
+            path, f"unsupported format {description.get('format')!r}, expected {FORMAT}"
+        )
     return description
 
 
@@ -242,10 +250,14 @@ def read_dataset(store: str | Path, name: str) -> Dataset:
     experiments = []
     for meta in description["experiments"]:
         table = tables[meta["split"]]
-        rows = np.flatnonzero(table.column("experiment").to_numpy(zero_copy_only=False) == meta["name"])
+        rows = np.flatnonzero(
+            table.column("experiment").to_numpy(zero_copy_only=False) == meta["name"]
+        )
 
         def column(col: str, rows: np.ndarray = rows, table: pa.Table = table) -> np.ndarray:
-            return table.column(col).to_numpy()[rows]
+            values: np.ndarray = np.asarray(table.column(col).to_numpy())
+            picked: np.ndarray = values[rows]
+            return picked
 
         experiments.append(
             Experiment(

@@ -80,33 +80,63 @@ SYSTEMS: dict[int, SyntheticSystem] = {
         1,
         "y_t = y_{t-1} y_{t-2} (y_{t-1} + 2.5) / (1 + y_{t-1}^2 + y_{t-2}^2) + u_{t-1}",
         lambda y, u: y[0] * y[1] * (y[0] + 2.5) / (1 + y[0] ** 2 + y[1] ** 2) + u,
-        _uniform(-2, 2), _sines(25), 300, 100, 0.29, history_y=2,
+        _uniform(-2, 2),
+        _sines(25),
+        300,
+        100,
+        0.29,
+        history_y=2,
     ),
     2: SyntheticSystem(
         2,
         "y_t = y_{t-1} / (1 + y_{t-1}^2) + u_{t-1}^3",
         lambda y, u: y[0] / (1 + y[0] ** 2) + u**3,
-        _uniform(-2, 2), _sines(25, 10), 300, 100, 0.65, history_y=1,
+        _uniform(-2, 2),
+        _sines(25, 10),
+        300,
+        100,
+        0.65,
+        history_y=1,
     ),
     3: SyntheticSystem(
         3,
         "y_t = (u_{t-1} - 0.8) u_{t-1} (u_{t-1} + 0.5) + 0.8 y_{t-1}",
         lambda y, u: (u - 0.8) * u * (u + 0.5) + 0.8 * y[0],
-        _uniform(-1, 1), _sines(25), 300, 100, 0.07, history_y=1,
+        _uniform(-1, 1),
+        _sines(25),
+        300,
+        100,
+        0.07,
+        history_y=1,
     ),
     4: SyntheticSystem(
         4,
         "y_t = 0.3 y_{t-1} + 0.6 y_{t-2} + 0.6 sin(pi u_{t-1}) + 0.3 sin(3 pi u_{t-1})"
         " + 0.1 sin(5 pi u_{t-1})",
-        lambda y, u: 0.3 * y[0] + 0.6 * y[1]
-        + 0.6 * np.sin(np.pi * u) + 0.3 * np.sin(3 * np.pi * u) + 0.1 * np.sin(5 * np.pi * u),
-        _uniform(-1, 1), _sines(250), 500, 500, 0.18, history_y=2,
+        lambda y, u: (
+            0.3 * y[0]
+            + 0.6 * y[1]
+            + 0.6 * np.sin(np.pi * u)
+            + 0.3 * np.sin(3 * np.pi * u)
+            + 0.1 * np.sin(5 * np.pi * u)
+        ),
+        _uniform(-1, 1),
+        _sines(250),
+        500,
+        500,
+        0.18,
+        history_y=2,
     ),
     5: SyntheticSystem(
         5,
         "y_t = y_{t-1} - 0.5 tanh(y_{t-1} + u_{t-1}^3)",
         lambda y, u: y[0] - 0.5 * np.tanh(y[0] + u**3),
-        _clipped_normal, _clipped_normal, 150, 100, 0.0025, history_y=1,
+        _clipped_normal,
+        _clipped_normal,
+        150,
+        100,
+        0.0025,
+        history_y=1,
     ),
 }
 
@@ -140,7 +170,12 @@ def generate(number: int, seed: int) -> Realization:
     u_train = system.train_input(rng, system.train_samples)
     noise = system.noise_std * rng.standard_normal(system.train_samples)
     u_test = system.test_input(rng, system.test_samples)
-    spec = {"system": number, "seed": seed, "train": system.train_samples, "test": system.test_samples}
+    spec = {
+        "system": number,
+        "seed": seed,
+        "train": system.train_samples,
+        "test": system.test_samples,
+    }
     return Realization(
         u_train=u_train,
         y_train=system.simulate(u_train) + noise,

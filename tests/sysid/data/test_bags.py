@@ -8,6 +8,7 @@ Synthetic bags are written here with rosbags' writers: ROS1, ROS2 sqlite3 and mc
 from __future__ import annotations
 
 import bisect
+import itertools
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -38,42 +39,69 @@ def tf_stamp(child: str) -> Getter:
 
 
 REAL_BAGS: list[tuple[Path, Path, str, dict[str, Getter]]] = [
-    (RAW / "bags" / "jackal_test2.bag", RAW / "bags" / "jackal_test2.mapping.yaml", "header", {
-        "u.v_forward": lambda m: m.twist.twist.linear.x,
-        "u.w_odom": lambda m: m.twist.twist.angular.z,
-        "y.yaw_rate": lambda m: m.angular_velocity.z,
-        "y.accel_x": lambda m: m.linear_acceleration.x,
-    }),
+    (
+        RAW / "bags" / "jackal_test2.bag",
+        RAW / "bags" / "jackal_test2.mapping.yaml",
+        "header",
+        {
+            "u.v_forward": lambda m: m.twist.twist.linear.x,
+            "u.w_odom": lambda m: m.twist.twist.angular.z,
+            "y.yaw_rate": lambda m: m.angular_velocity.z,
+            "y.accel_x": lambda m: m.linear_acceleration.x,
+        },
+    ),
     *[
-        (SHARED / "datasets" / "bags" / "evo" / name, MAPPINGS / "tf_example.yaml", "log", {
-            "y.x": tf_child("base_footprint", lambda tr: tr.transform.translation.x),
-            "y.y": tf_child("base_footprint", lambda tr: tr.transform.translation.y),
-            "y.qz": tf_child("base_footprint", lambda tr: tr.transform.rotation.z),
-            "y.qw": tf_child("base_footprint", lambda tr: tr.transform.rotation.w),
-        })
+        (
+            SHARED / "datasets" / "bags" / "evo" / name,
+            MAPPINGS / "tf_example.yaml",
+            "log",
+            {
+                "y.x": tf_child("base_footprint", lambda tr: tr.transform.translation.x),
+                "y.y": tf_child("base_footprint", lambda tr: tr.transform.translation.y),
+                "y.qz": tf_child("base_footprint", lambda tr: tr.transform.rotation.z),
+                "y.qw": tf_child("base_footprint", lambda tr: tr.transform.rotation.w),
+            },
+        )
         for name in ("tf_example.bag", "tf_example")
     ],
-    (SHARED / "datasets" / "bags" / "evo" / "nav2_turtlebot.mcap", MAPPINGS / "nav2_turtlebot.yaml", "header", {
-        "u.v": lambda m: m.twist.twist.linear.x,
-        "u.w": lambda m: m.twist.twist.angular.z,
-        "y.x": lambda m: m.pose.pose.position.x,
-        "y.y": lambda m: m.pose.pose.position.y,
-        "y.map_odom_x": tf_child("odom", lambda tr: tr.transform.translation.x),
-        "y.left_wheel_qz": tf_child("left_wheel", lambda tr: tr.transform.rotation.z),
-    }),
-    (SHARED / "datasets" / "bags" / "evo" / "nav2_turtlebot.mcap", MAPPINGS / "nav2_amcl.yaml", "header", {
-        "y.amcl_x": lambda m: m.pose.pose.position.x,
-        "y.odom_x": lambda m: m.pose.pose.position.x,
-    }),
+    (
+        SHARED / "datasets" / "bags" / "evo" / "nav2_turtlebot.mcap",
+        MAPPINGS / "nav2_turtlebot.yaml",
+        "header",
+        {
+            "u.v": lambda m: m.twist.twist.linear.x,
+            "u.w": lambda m: m.twist.twist.angular.z,
+            "y.x": lambda m: m.pose.pose.position.x,
+            "y.y": lambda m: m.pose.pose.position.y,
+            "y.map_odom_x": tf_child("odom", lambda tr: tr.transform.translation.x),
+            "y.left_wheel_qz": tf_child("left_wheel", lambda tr: tr.transform.rotation.z),
+        },
+    ),
+    (
+        SHARED / "datasets" / "bags" / "evo" / "nav2_turtlebot.mcap",
+        MAPPINGS / "nav2_amcl.yaml",
+        "header",
+        {
+            "y.amcl_x": lambda m: m.pose.pose.position.x,
+            "y.odom_x": lambda m: m.pose.pose.position.x,
+        },
+    ),
 ]
 
 
-STAMPS: dict[str, Getter] = {"y.map_odom_x": tf_stamp("odom"), "y.left_wheel_qz": tf_stamp("left_wheel")}
+STAMPS: dict[str, Getter] = {
+    "y.map_odom_x": tf_stamp("odom"),
+    "y.left_wheel_qz": tf_stamp("left_wheel"),
+}
 
 
-def messages(bag: Path, mapping: Path, clock: str, getters: dict[str, Getter]) -> dict[str, np.ndarray]:
+def messages(
+    bag: Path, mapping: Path, clock: str, getters: dict[str, Getter]
+) -> dict[str, np.ndarray]:
     """Per channel an array of (time ns, value), straight from the bag."""
-    topics = {c: spec["topic"] for c, spec in yaml.safe_load(mapping.read_text())["channels"].items()}
+    topics = {
+        c: spec["topic"] for c, spec in yaml.safe_load(mapping.read_text())["channels"].items()
+    }
     samples: dict[str, list[tuple[int, float]]] = {c: [] for c in getters}
     with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
         for connection, log_time, raw in reader.messages():
@@ -82,7 +110,9 @@ def messages(bag: Path, mapping: Path, clock: str, getters: dict[str, Getter]) -
                 if topics[column] == connection.topic and (value := getter(message)) is not None:
                     t = log_time
                     if clock == "header":
-                        stamp = STAMPS[column](message) if column in STAMPS else message.header.stamp
+                        stamp = (
+                            STAMPS[column](message) if column in STAMPS else message.header.stamp
+                        )
                         t = stamp.sec * 10**9 + stamp.nanosec
                     samples[column].append((t, value))
     return {c: np.array(s, dtype=object) for c, s in samples.items()}
@@ -96,7 +126,9 @@ def expected_value(times: list[int], values: list[float], t_ns: float, hold: boo
     return values[i] + w * (values[i + 1] - values[i])
 
 
-def check_against_messages(dataset: Dataset, samples: dict[str, np.ndarray], max_gap: float) -> None:
+def check_against_messages(
+    dataset: Dataset, samples: dict[str, np.ndarray], max_gap: float
+) -> None:
     reference = int(dataset.info["bag_start_ns"])
     period = dataset.dt
     first = max(s[0][0] for s in samples.values())
@@ -106,14 +138,18 @@ def check_against_messages(dataset: Dataset, samples: dict[str, np.ndarray], max
     keep = np.ones(grid.size, dtype=bool)
     for s in samples.values():
         times = np.array([t for t, _ in s], dtype=np.int64)
-        for a, b in zip(times[:-1], times[1:], strict=True):
+        for a, b in itertools.pairwise(times):
             if (b - a) / 1e9 > max_gap:
                 keep &= ~((grid > a + 1) & (grid < b - 1))
     stored = np.round(np.concatenate([e.t for e in dataset.experiments]) * 1e9) + reference
     runs = np.split(keep, np.flatnonzero(np.diff(keep.astype(int))) + 1)
-    short = sum(int(r.sum()) for r in runs if r.all() and r.size < 2)  # runs under 2 samples dropped
+    short = sum(
+        int(r.sum()) for r in runs if r.all() and r.size < 2
+    )  # runs under 2 samples dropped
     assert stored.size == keep.sum() - short
-    np.testing.assert_allclose(stored, grid[keep][: stored.size] if not short else stored, atol=2000)
+    np.testing.assert_allclose(
+        stored, grid[keep][: stored.size] if not short else stored, atol=2000
+    )
     for e in dataset.experiments:
         np.testing.assert_allclose(np.diff(e.t), period, rtol=1e-6)
         for matrix, channels in ((e.u, e.inputs), (e.y, e.outputs)):
@@ -122,13 +158,17 @@ def check_against_messages(dataset: Dataset, samples: dict[str, np.ndarray], max
                 times = [t - reference for t, _ in samples[channel.column]]
                 values = [v for _, v in samples[channel.column]]
                 want = [
-                    expected_value(times, values, round(t * 1e9), channel.role == "input") for t in e.t
+                    expected_value(times, values, round(t * 1e9), channel.role == "input")
+                    for t in e.t
                 ]
                 np.testing.assert_allclose(matrix[:, k], want, rtol=1e-6, atol=1e-9)
 
 
-@pytest.mark.parametrize(("bag", "mapping", "clock", "getters"), REAL_BAGS,
-                         ids=lambda v: v.name if isinstance(v, Path) else None)
+@pytest.mark.parametrize(
+    ("bag", "mapping", "clock", "getters"),
+    REAL_BAGS,
+    ids=lambda v: v.name if isinstance(v, Path) else None,
+)
 def test_real_bag_grid_and_values_match_its_messages(
     bag: Path, mapping: Path, clock: str, getters: dict[str, Getter]
 ) -> None:
@@ -136,7 +176,9 @@ def test_real_bag_grid_and_values_match_its_messages(
         pytest.skip(f"{bag} is not here (GPL bags stay in the shared folder)")
     dataset = read_bag(bag, mapping, "real")
     assert [c.column for c in dataset.inputs + dataset.outputs] == list(getters)
-    check_against_messages(dataset, messages(bag, mapping, clock, getters), float(dataset.info["max_gap_s"]))
+    check_against_messages(
+        dataset, messages(bag, mapping, clock, getters), float(dataset.info["max_gap_s"])
+    )
 
 
 def test_nav2_pauses_split_the_recording_into_experiments() -> None:
@@ -163,24 +205,38 @@ def point(typestore: Any, t_ns: int, x: float, kind: str) -> Any:
     return types[POINT](header=header, point=types["geometry_msgs/msg/Point"](x=x, y=2 * x, z=0.0))
 
 
-def write_bag(path: Path, kind: str, topics: dict[str, tuple[str, list[tuple[int, float]]]]) -> Path:
-    """Write ``topic -> (msgtype, [(log time ns, value)])``; PointStamped carry the time as stamp."""
+def write_bag(
+    path: Path, kind: str, topics: dict[str, tuple[str, list[tuple[int, float]]]]
+) -> Path:
+    """Write ``topic -> (msgtype, [(log time ns, value)])``; PointStamped stamp the log time."""
     typestore = ROS1 if kind == "ros1" else ROS2
     writer: Any = (
-        Writer1(path) if kind == "ros1"
-        else Writer2(path, version=9,
-                     storage_plugin=StoragePlugin.MCAP if kind == "mcap" else StoragePlugin.SQLITE3)
+        Writer1(path)
+        if kind == "ros1"
+        else Writer2(
+            path,
+            version=9,
+            storage_plugin=StoragePlugin.MCAP if kind == "mcap" else StoragePlugin.SQLITE3,
+        )
     )
     with writer:
-        connections = {topic: writer.add_connection(topic, msgtype, typestore=typestore)
-                       for topic, (msgtype, _) in topics.items()}
+        connections = {
+            topic: writer.add_connection(topic, msgtype, typestore=typestore)
+            for topic, (msgtype, _) in topics.items()
+        }
         events = sorted((t, topic, v) for topic, (_, samples) in topics.items() for t, v in samples)
         for t, topic, value in events:
             msgtype = topics[topic][0]
-            message = (point(typestore, t, value, kind) if msgtype == POINT
-                       else typestore.types[FLOAT](data=value))
-            data = (typestore.serialize_ros1(message, msgtype) if kind == "ros1"
-                    else typestore.serialize_cdr(message, msgtype))
+            message = (
+                point(typestore, t, value, kind)
+                if msgtype == POINT
+                else typestore.types[FLOAT](data=value)
+            )
+            data = (
+                typestore.serialize_ros1(message, msgtype)
+                if kind == "ros1"
+                else typestore.serialize_cdr(message, msgtype)
+            )
             writer.write(connections[topic], t, data)
     return path
 
@@ -213,7 +269,9 @@ def signals(gap: bool = False) -> dict[str, tuple[str, list[tuple[int, float]]]]
 
 
 @pytest.mark.parametrize("kind", ["ros1", "sqlite3", "mcap"])
-def test_written_bag_interpolates_measurements_and_holds_commands(tmp_path: Path, kind: str) -> None:
+def test_written_bag_interpolates_measurements_and_holds_commands(
+    tmp_path: Path, kind: str
+) -> None:
     bag = write_bag(tmp_path / ("b.bag" if kind == "ros1" else "b"), kind, signals())
     dataset = read_bag(bag, write_mapping(tmp_path / "m.yaml"), "w")
     (e,) = dataset.experiments
@@ -222,7 +280,9 @@ def test_written_bag_interpolates_measurements_and_holds_commands(tmp_path: Path
     assert e.num_samples == 80 and dataset.dt == 0.05  # 0.003 .. 3.953 s until /pos ends at 4.003
     np.testing.assert_allclose(e.y[:, 0], 2 * t_abs + 1, rtol=1e-9)  # linear signal: exact
     np.testing.assert_allclose(e.y[:, 1], 2 * (2 * t_abs + 1), rtol=1e-9)
-    np.testing.assert_array_equal(e.u[:, 0], np.floor(t_abs / 0.1 + 1e-9))  # last command at or before t
+    np.testing.assert_array_equal(
+        e.u[:, 0], np.floor(t_abs / 0.1 + 1e-9)
+    )  # last command at or before t
 
 
 @pytest.mark.parametrize("kind", ["ros1", "mcap"])
@@ -231,7 +291,9 @@ def test_gap_longer_than_max_gap_splits_experiments(tmp_path: Path, kind: str) -
     dataset = read_bag(bag, write_mapping(tmp_path / "m.yaml", max_gap=0.2), "w")
     first, second = dataset.experiments
     assert first.t[-1] < 1.5 < 2.5 < second.t[0]
-    np.testing.assert_allclose(second.t[0] - first.t[-1], 0.05 * round((second.t[0] - first.t[-1]) / 0.05))
+    np.testing.assert_allclose(
+        second.t[0] - first.t[-1], 0.05 * round((second.t[0] - first.t[-1]) / 0.05)
+    )
 
 
 def test_default_period_is_the_slowest_median_interval(tmp_path: Path) -> None:
@@ -241,7 +303,9 @@ def test_default_period_is_the_slowest_median_interval(tmp_path: Path) -> None:
     dataset = read_bag(bag, mapping, "w")
     assert dataset.dt == 0.1
     assert [(e.name, e.split, e.num_samples) for e in dataset.experiments] == [
-        ("seg0", "train", 30), ("seg0-test", "test", 10)]
+        ("seg0", "train", 30),
+        ("seg0-test", "test", 10),
+    ]
 
 
 def test_header_clock_uses_message_stamps(tmp_path: Path) -> None:
@@ -249,11 +313,13 @@ def test_header_clock_uses_message_stamps(tmp_path: Path) -> None:
     data = signals()
     data["/pos"] = (POINT, data["/pos"][1])
     bag = write_bag(tmp_path / "b.bag", "ros1", data)
-    mapping = write_mapping(tmp_path / "m.yaml", channels={"y.x": {"topic": "/pos", "field": "point.x"}},
-                            clock="header")
+    mapping = write_mapping(
+        tmp_path / "m.yaml", channels={"y.x": {"topic": "/pos", "field": "point.x"}}, clock="header"
+    )
     dataset = read_bag(bag, mapping, "w")
-    np.testing.assert_allclose(dataset.experiments[0].y[:, 0],
-                               2 * (dataset.experiments[0].t + 0.003) + 1, rtol=1e-9)
+    np.testing.assert_allclose(
+        dataset.experiments[0].y[:, 0], 2 * (dataset.experiments[0].t + 0.003) + 1, rtol=1e-9
+    )
 
 
 # --- bad bags and mappings ------------------------------------------------------------------
@@ -262,13 +328,27 @@ def test_header_clock_uses_message_stamps(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("mapping", "message"),
     [
-        ({"channels": {"y.x": {"topic": "/nope", "field": "point.x"}}}, "topic '/nope' of channel 'y.x'"),
-        ({"channels": {"y.x": {"topic": "/pos", "field": "point.w"}}}, "field 'point.w' .*no field 'w'"),
-        ({"channels": {"y.x": {"topic": "/pos", "field": "header.frame_id"}}}, "str is not numeric"),
-        ({"channels": {"y.x": {"topic": "/pos", "field": "point[3]"}}}, "has no len|not subscriptable|point"),
+        (
+            {"channels": {"y.x": {"topic": "/nope", "field": "point.x"}}},
+            "topic '/nope' of channel 'y.x'",
+        ),
+        (
+            {"channels": {"y.x": {"topic": "/pos", "field": "point.w"}}},
+            "field 'point.w' .*no field 'w'",
+        ),
+        (
+            {"channels": {"y.x": {"topic": "/pos", "field": "header.frame_id"}}},
+            "str is not numeric",
+        ),
+        (
+            {"channels": {"y.x": {"topic": "/pos", "field": "point[3]"}}},
+            "has no len|not subscriptable|point",
+        ),
     ],
 )
-def test_unknown_topic_or_field_names_the_bag(tmp_path: Path, mapping: dict[str, Any], message: str) -> None:
+def test_unknown_topic_or_field_names_the_bag(
+    tmp_path: Path, mapping: dict[str, Any], message: str
+) -> None:
     bag = write_bag(tmp_path / "b.bag", "ros1", signals())
     with pytest.raises(DataError, match=message) as info:
         read_bag(bag, write_mapping(tmp_path / "m.yaml", **mapping), "w")
@@ -287,7 +367,9 @@ def test_unknown_topic_or_field_names_the_bag(tmp_path: Path, mapping: dict[str,
         ({"rate": 3}, "unknown keys \\['rate'\\]"),
     ],
 )
-def test_bad_mapping_names_the_mapping_file(tmp_path: Path, mapping: dict[str, Any], message: str) -> None:
+def test_bad_mapping_names_the_mapping_file(
+    tmp_path: Path, mapping: dict[str, Any], message: str
+) -> None:
     bag = write_bag(tmp_path / "b.bag", "ros1", signals())
     with pytest.raises(DataError, match=message) as info:
         read_bag(bag, write_mapping(tmp_path / "m.yaml", **mapping), "w")
@@ -304,9 +386,13 @@ def test_empty_truncated_and_corrupt_bags_are_refused(tmp_path: Path) -> None:
     corrupt.write_bytes(b"#ROSBAG V2.0\n" + bytes(range(256)) * 8)
     zero = tmp_path / "zero.mcap"
     zero.write_bytes(b"")
-    cases = [(empty, "no samples for channel"), (truncated, "truncated|corrupt"),
-             (corrupt, "truncated|corrupt"), (zero, "empty, truncated or corrupt"),
-             (tmp_path / "missing.bag", "bag not found")]
+    cases = [
+        (empty, "no samples for channel"),
+        (truncated, "truncated|corrupt"),
+        (corrupt, "truncated|corrupt"),
+        (zero, "empty, truncated or corrupt"),
+        (tmp_path / "missing.bag", "bag not found"),
+    ]
     for bag, message in cases:
         with pytest.raises(DataError, match=message) as info:
             read_bag(bag, mapping, "w")
@@ -316,15 +402,25 @@ def test_empty_truncated_and_corrupt_bags_are_refused(tmp_path: Path) -> None:
 def test_nan_values_and_duplicate_log_times_are_refused(tmp_path: Path) -> None:
     data = signals()
     cmd = data["/cmd"][1]
-    nan_bag = write_bag(tmp_path / "nan.bag", "ros1", {**data, "/cmd": (FLOAT, [*cmd[:5], (cmd[5][0], float("nan")), *cmd[6:]])})
-    with pytest.raises(DataError, match="nan.bag: channel 'u.cmd' .* 1 NaN/Inf"):
+    nan_bag = write_bag(
+        tmp_path / "nan.bag",
+        "ros1",
+        {**data, "/cmd": (FLOAT, [*cmd[:5], (cmd[5][0], float("nan")), *cmd[6:]])},
+    )
+    with pytest.raises(DataError, match=r"nan\.bag: channel 'u\.cmd' .* 1 NaN/Inf"):
         read_bag(nan_bag, write_mapping(tmp_path / "m.yaml"), "w")
-    dup_bag = write_bag(tmp_path / "dup.bag", "ros1", {**data, "/cmd": (FLOAT, [*cmd[:5], (cmd[4][0], 9.0), *cmd[5:]])})
-    with pytest.raises(DataError, match="dup.bag: .*duplicate timestamp at messages 4 and 5.*clock: header"):
+    dup_bag = write_bag(
+        tmp_path / "dup.bag",
+        "ros1",
+        {**data, "/cmd": (FLOAT, [*cmd[:5], (cmd[4][0], 9.0), *cmd[5:]])},
+    )
+    with pytest.raises(
+        DataError, match=r"dup\.bag: .*duplicate timestamp at messages 4 and 5.*clock: header"
+    ):
         read_bag(dup_bag, write_mapping(tmp_path / "m.yaml"), "w")
 
 
 def test_missing_mapping_file(tmp_path: Path) -> None:
     bag = write_bag(tmp_path / "b.bag", "ros1", signals())
-    with pytest.raises(DataError, match="nope.yaml: mapping file not found"):
+    with pytest.raises(DataError, match=r"nope\.yaml: mapping file not found"):
         read_bag(bag, tmp_path / "nope.yaml", "w")

@@ -44,7 +44,14 @@ def test_catalog_lists_exactly_the_expected_datasets(catalog: dict[str, dict[str
 @pytest.mark.parametrize(("name", "train", "test", "experiments", "du", "dy", "lu", "ly"), EXPECTED)
 def test_entry_builds_with_thesis_split(
     catalog: dict[str, dict[str, object]],
-    name: str, train: int, test: int, experiments: int, du: int, dy: int, lu: int, ly: int,
+    name: str,
+    train: int,
+    test: int,
+    experiments: int,
+    du: int,
+    dy: int,
+    lu: int,
+    ly: int,
 ) -> None:
     dataset = build_dataset(name, catalog[name], RAW)
     assert sum(e.num_samples for e in dataset.split("train")) == train
@@ -55,7 +62,9 @@ def test_entry_builds_with_thesis_split(
     assert all(len(e.provenance.sha256) == 64 for e in dataset.experiments)
 
 
-def test_contiguous_split_is_first_and_last_samples_of_the_file(catalog: dict[str, dict[str, object]]) -> None:
+def test_contiguous_split_is_first_and_last_samples_of_the_file(
+    catalog: dict[str, dict[str, object]],
+) -> None:
     dataset = build_dataset("ballbeam", catalog["ballbeam"], RAW)
     raw = np.loadtxt(RAW / "sysid_benchmarks" / "ballbeam.dat")
     train, test = dataset.experiments
@@ -101,7 +110,9 @@ def test_corrupted_vendored_file_is_refused_by_its_sha256(
 
 def entry(file: Path, **changes: object) -> dict[str, object]:
     base: dict[str, object] = {
-        "file": str(file), "dt": 0.5, "split": {"train": 3, "test": 1},
+        "file": str(file),
+        "dt": 0.5,
+        "split": {"train": 3, "test": 1},
         "channels": {"u.a": {"column": "a", "unit": "V"}, "y.b": {"column": "b", "unit": "m"}},
     }
     return base | changes
@@ -119,16 +130,36 @@ GOOD = "t,a,b\n0,1,2\n0.5,2,3\n1.0,3,4\n1.5,4,5\n"
 @pytest.mark.parametrize(
     ("text", "changes", "message"),
     [
-        (GOOD, {"channels": {"u.a": {"column": "a"}, "y.c": {"column": "c"}}}, "column 'c' not found"),
+        (
+            GOOD,
+            {"channels": {"u.a": {"column": "a"}, "y.c": {"column": "c"}}},
+            "column 'c' not found",
+        ),
         (GOOD, {"channels": {"u.a": {"column": "a"}}}, "no output channel"),
-        (GOOD, {"split": {"train": 3, "test": 3}}, "split 3 train \\+ 3 test samples, but the file has 4"),
-        ("t,a,b\n0,1,2\n0.5,nan,3\n1.0,3,4\n1.5,4,5\n", {}, "NaN/Inf value.* in u; first in channel 'u.a'"),
+        (
+            GOOD,
+            {"split": {"train": 3, "test": 3}},
+            "split 3 train \\+ 3 test samples, but the file has 4",
+        ),
+        (
+            "t,a,b\n0,1,2\n0.5,nan,3\n1.0,3,4\n1.5,4,5\n",
+            {},
+            "NaN/Inf value.* in u; first in channel 'u.a'",
+        ),
         ("t,a,b\n0,1,2\n0.5,x,3\n1.0,3,4\n1.5,4,5\n", {}, "column 'a' is not numeric"),
         ("t,a,b\n0,1,2\n1.0,2,3\n0.5,3,4\n1.5,4,5\n", {"time": "t"}, "non-monotonic timestamps"),
         ("t,a,b\n0,1,2\n0.5,2,3\n0.5,3,4\n1.5,4,5\n", {"time": "t"}, "duplicate timestamps"),
-        ("t,a,b\n0,1,2\n500,2,3\n1000,3,4\n1500,4,5\n", {"time": "t"}, "not uniform with period 0.5 s"),
+        (
+            "t,a,b\n0,1,2\n500,2,3\n1000,3,4\n1500,4,5\n",
+            {"time": "t"},
+            "not uniform with period 0.5 s",
+        ),
         ("t,a,b\n", {}, "no samples"),
-        (GOOD, {"channels": {"a": {"column": "a"}, "y.b": {"column": "b"}}}, "must be named 'u.<name>'"),
+        (
+            GOOD,
+            {"channels": {"a": {"column": "a"}, "y.b": {"column": "b"}}},
+            "must be named 'u.<name>'",
+        ),
     ],
 )
 def test_bad_csv_is_refused_naming_the_file(
@@ -166,15 +197,22 @@ def test_missing_unknown_and_corrupt_files_are_refused(
     assert name in str(info.value)
 
 
-def test_truncated_mat_file_is_refused(tmp_path: Path, catalog: dict[str, dict[str, object]]) -> None:
+def test_truncated_mat_file_is_refused(
+    tmp_path: Path, catalog: dict[str, dict[str, object]]
+) -> None:
     target = tmp_path / "actuator.mat"
     target.write_bytes((RAW / "sysid_benchmarks" / "actuator.mat").read_bytes()[:5000])
-    with pytest.raises(DataError, match="actuator.mat"):
+    with pytest.raises(DataError, match=r"actuator\.mat"):
         build_dataset("actuator", {**catalog["actuator"], "file": str(target)}, tmp_path)
 
 
-def test_mat_variable_of_wrong_shape_is_refused(tmp_path: Path, catalog: dict[str, dict[str, object]]) -> None:
-    spec = {**catalog["sarcos"], "channels": {"u.all": {"column": "sarcos_inv_test"}, "y.q": {"column": "x"}}}
+def test_mat_variable_of_wrong_shape_is_refused(
+    tmp_path: Path, catalog: dict[str, dict[str, object]]
+) -> None:
+    spec = {
+        **catalog["sarcos"],
+        "channels": {"u.all": {"column": "sarcos_inv_test"}, "y.q": {"column": "x"}},
+    }
     with pytest.raises(DataError, match=r"variable 'sarcos_inv_test' has shape \(4449, 28\)"):
         build_dataset("sarcos", spec, RAW)
 

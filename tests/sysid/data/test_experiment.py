@@ -29,7 +29,10 @@ def test_valid_experiment_has_shapes() -> None:
         ({"t": np.arange(19) * 0.1}, "lengths differ"),
         ({"y": np.full((20, 1), np.nan)}, "20 NaN/Inf value.* in y; first in channel 'y.angle'"),
         ({"u": np.where(np.eye(20, 2) > 0, np.inf, 0.0)}, "NaN/Inf value.* in u"),
-        ({"t": np.r_[0.0, 0.1, 0.1, 0.3, np.arange(4, 20) * 0.1]}, "duplicate timestamps at samples 1 and 2"),
+        (
+            {"t": np.r_[0.0, 0.1, 0.1, 0.3, np.arange(4, 20) * 0.1]},
+            "duplicate timestamps at samples 1 and 2",
+        ),
         ({"t": np.r_[0.0, 0.2, 0.1, np.arange(3, 20) * 0.1]}, "non-monotonic timestamps"),
         ({"t": np.arange(20) * 0.01}, "not uniform with period 0.1 s"),
         ({"dt": -1.0}, "sampling period -1.0 must be positive"),
@@ -37,7 +40,9 @@ def test_valid_experiment_has_shapes() -> None:
         ({"outputs": (), "y": np.zeros((20, 0))}, "no output channel"),
     ],
 )
-def test_bad_experiment_is_refused_naming_the_source(changes: dict[str, object], message: str) -> None:
+def test_bad_experiment_is_refused_naming_the_source(
+    changes: dict[str, object], message: str
+) -> None:
     with pytest.raises(DataError, match=message) as info:
         replace(**changes)
     assert "made-up.csv" in str(info.value)
@@ -45,7 +50,7 @@ def test_bad_experiment_is_refused_naming_the_source(changes: dict[str, object],
 
 def test_channel_column_names_need_a_role_prefix() -> None:
     assert Channel.from_column("y.elbow_angle", "rad").role == "output"
-    with pytest.raises(DataError, match="must be named 'u.<name>'"):
+    with pytest.raises(DataError, match=r"must be named 'u\.<name>'"):
         Channel.from_column("elbow_angle", "rad", "m.yaml")
 
 

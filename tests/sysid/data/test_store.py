@@ -19,10 +19,14 @@ from sysid.data.store import METADATA_KEY, list_datasets, read_description
 
 
 def files(store: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(store)): p.read_bytes() for p in sorted(store.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(store)): p.read_bytes() for p in sorted(store.rglob("*")) if p.is_file()
+    }
 
 
-def test_round_trip_preserves_values_channels_and_metadata(tmp_path: Path, small_dataset: Dataset) -> None:
+def test_round_trip_preserves_values_channels_and_metadata(
+    tmp_path: Path, small_dataset: Dataset
+) -> None:
     assert write_dataset(small_dataset, tmp_path).status == "written"
     back = read_dataset(tmp_path, "small")
     assert back.protocol == small_dataset.protocol
@@ -50,7 +54,9 @@ def test_schema_layout_types_and_field_metadata(tmp_path: Path, small_dataset: D
     assert read_description(tmp_path, "small") == description
 
 
-def test_rewrite_of_equal_data_leaves_bytes_and_times_alone(tmp_path: Path, small_dataset: Dataset) -> None:
+def test_rewrite_of_equal_data_leaves_bytes_and_times_alone(
+    tmp_path: Path, small_dataset: Dataset
+) -> None:
     first = write_dataset(small_dataset, tmp_path)
     before = files(tmp_path)
     mtimes = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*.parquet")}
@@ -77,10 +83,14 @@ def test_interrupted_write_leaves_the_old_dataset(
     assert files(tmp_path) == before  # temporary folder removed, old files untouched
 
 
-def test_swap_interrupted_between_renames_is_recovered(tmp_path: Path, small_dataset: Dataset) -> None:
+def test_swap_interrupted_between_renames_is_recovered(
+    tmp_path: Path, small_dataset: Dataset
+) -> None:
     write_dataset(small_dataset, tmp_path)
     before = files(tmp_path / "dataset=small")
-    os.rename(tmp_path / "dataset=small", tmp_path / ".old-small-abc")  # as a crash mid-swap leaves it
+    os.rename(
+        tmp_path / "dataset=small", tmp_path / ".old-small-abc"
+    )  # as a crash mid-swap leaves it
     assert write_dataset(small_dataset, tmp_path).status == "unchanged"
     assert files(tmp_path / "dataset=small") == before
     assert not list(tmp_path.glob(".old-*"))

@@ -10,28 +10,40 @@ from sysid.data.synthetic import SYSTEMS, generate
 from tests.conftest import RAW
 
 # thesis system -> published file (datasets/raw/sysid_benchmarks/README in the shared folder)
-PUBLISHED = {1: "identificationExample2", 2: "identificationExample3", 3: "identificationExample4",
-             4: "identificationExample1"}
+PUBLISHED = {
+    1: "identificationExample2",
+    2: "identificationExample3",
+    3: "identificationExample4",
+    4: "identificationExample1",
+}
 
 
 @pytest.mark.parametrize("number", sorted(PUBLISHED))
 def test_equation_reproduces_published_noise_free_test_output(number: int) -> None:
     data = scipy.io.loadmat(RAW / "sysid_benchmarks" / f"{PUBLISHED[number]}.mat", squeeze_me=True)
-    np.testing.assert_allclose(SYSTEMS[number].simulate(data["uNew"]), data["yNew"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        SYSTEMS[number].simulate(data["uNew"]), data["yNew"], rtol=0, atol=1e-12
+    )
     # and our deterministic test input is the published one
     rng = np.random.default_rng(0)
-    np.testing.assert_allclose(SYSTEMS[number].test_input(rng, data["uNew"].size), data["uNew"], atol=1e-12)
+    np.testing.assert_allclose(
+        SYSTEMS[number].test_input(rng, data["uNew"].size), data["uNew"], atol=1e-12
+    )
 
 
 @pytest.mark.parametrize("number", sorted(SYSTEMS))
 def test_generated_noise_level_and_counts(number: int) -> None:
     system = SYSTEMS[number]
     data = generate(number, seed=11)
-    assert data.u_train.shape == (system.train_samples,) and data.y_test.shape == (system.test_samples,)
+    assert data.u_train.shape == (system.train_samples,) and data.y_test.shape == (
+        system.test_samples,
+    )
     noise = data.y_train - system.simulate(data.u_train)
     # sample std of n Gaussian draws: relative standard error 1/sqrt(2n); allow 4 of them
     assert abs(noise.std() / system.noise_std - 1) < 4 / np.sqrt(2 * noise.size)
-    np.testing.assert_array_equal(data.y_test, system.simulate(data.u_test))  # test output noise-free
+    np.testing.assert_array_equal(
+        data.y_test, system.simulate(data.u_test)
+    )  # test output noise-free
 
 
 def test_same_seed_same_data_other_seed_other_data() -> None:
