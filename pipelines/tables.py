@@ -16,39 +16,27 @@ def _samples(description: dict[str, Any], split: str) -> int:
 
 def _period(description: dict[str, Any]) -> str:
     if description["info"].get("period_known") == "false":
-        return f"{description['dt']:g} (sample units)"
+        return f"{description['dt']:g} sample"
     return f"{description['dt']:g} s"
 
 
 def datasets_table(descriptions: Sequence[dict[str, Any]]) -> Table:
     """One row per dataset: experiments, samples per split, channels, period."""
     table = Table(title="Datasets")
-    for header in (
-        "dataset",
-        "experiments",
-        "train",
-        "test",
-        "inputs",
-        "outputs",
-        "period",
-        "description",
-    ):
-        table.add_column(
-            header, justify="right" if header in ("experiments", "train", "test") else "left"
-        )
+    table.add_column("dataset", no_wrap=True)
+    for header in ("experiments", "train", "test", "Du", "Dy"):
+        table.add_column(header, justify="right")
+    table.add_column("period", no_wrap=True)
     for d in descriptions:
-        channels = {
-            role: [c for c in d["channels"] if c["role"] == role] for role in ("input", "output")
-        }
+        roles = [c["role"] for c in d["channels"]]
         table.add_row(
             d["dataset"],
             str(len(d["experiments"])),
             str(_samples(d, "train")),
             str(_samples(d, "test")),
-            str(len(channels["input"])),
-            str(len(channels["output"])),
+            str(roles.count("input")),
+            str(roles.count("output")),
             _period(d),
-            d["description"],
         )
     return table
 

@@ -262,7 +262,7 @@ def _synthetic_dataset(name: str, entry: dict[str, Any]) -> Dataset:
         name=name,
         experiments=experiments,
         protocol=_protocol(entry, system.history_u, system.history_y, name),
-        description=str(entry.get("description", system.equation)),
+        description=str(entry.get("description", f"Table 3 system {number}, seed {seed}")),
         info={"period_known": "false", "seed": str(seed), "equation": system.equation},
     )
 
