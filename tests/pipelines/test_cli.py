@@ -117,6 +117,16 @@ def test_bag_ingest(tmp_path: Path, store: Path) -> None:
     assert len(pd.read_parquet(store / "dataset=rig")) == 80
 
 
+def assert_refused(
+    args: list[str], file: str, problem: str, store: Path, before: dict[str, bytes]
+) -> None:
+    """``deft ingest ARGS`` exits 1, names the file and the problem, and leaves the store."""
+    result = runner.invoke(app, ["ingest", *args, "--name", "bad", "--store", str(store)])
+    assert result.exit_code == 1, (args, result.output)
+    assert file in result.output and problem in result.output, result.output
+    assert snapshot(store) == before
+
+
 def bad_csv_cases(tmp: Path) -> list[tuple[list[str], str, str]]:
     """(arguments, file the message names, problem) for each bad CSV input."""
 
@@ -159,25 +169,8 @@ def test_bad_csv_exits_nonzero_naming_the_file_and_writes_nothing(
 ) -> None:
     before = snapshot(store)
     for args, file, problem in bad_csv_cases(tmp_path):
-        result = runner.invoke(
-            app,
-            [
-                "ingest",
-                "--csv",
-                *args,
-                "--inputs",
-                "a",
-                "--dt",
-                "0.1",
-                "--name",
-                "bad",
-                "--store",
-                str(store),
-            ],
-        )
-        assert result.exit_code == 1, (args, result.output)
-        assert file in result.output and problem in result.output, result.output
-        assert snapshot(store) == before
+        csv_args = ["--csv", *args, "--inputs", "a", "--dt", "0.1"]
+        assert_refused(csv_args, file, problem, store, before)
 
 
 def test_bad_bags_exit_nonzero_naming_the_file_and_write_nothing(
@@ -210,23 +203,8 @@ def test_bad_bags_exit_nonzero_naming_the_file_and_write_nothing(
     ]
     before = snapshot(store)
     for bag, mapping_file, file, problem in cases:
-        result = runner.invoke(
-            app,
-            [
-                "ingest",
-                "--bag",
-                str(bag),
-                "--mapping",
-                str(mapping_file),
-                "--name",
-                "bad",
-                "--store",
-                str(store),
-            ],
-        )
-        assert result.exit_code == 1, (bag, result.output)
-        assert file in result.output and problem in result.output, result.output
-        assert snapshot(store) == before
+        bag_args = ["--bag", str(bag), "--mapping", str(mapping_file)]
+        assert_refused(bag_args, file, problem, store, before)
 
 
 def test_usage_errors(store: Path) -> None:
