@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -12,8 +13,8 @@ from sysid.data import Channel, Dataset, Experiment, Protocol, Provenance
 REPO = Path(__file__).resolve().parents[1]
 RAW = REPO / "datasets" / "raw"
 CATALOG = REPO / "datasets" / "catalog.yaml"
-# ../shared holds data we may test against but never ship (e.g. GPL bags); optional.
-SHARED = REPO.parent / "shared"
+# ../shared (or $DEFT_SHARED) holds data we may test against but never ship (GPL bags); optional.
+SHARED = Path(os.environ.get("DEFT_SHARED", REPO.parent / "shared"))
 
 
 def make_experiment(
