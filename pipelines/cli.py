@@ -97,7 +97,9 @@ def ingest_command(
     mapping: Annotated[
         Path | None, typer.Option(help="Topic/field mapping YAML for --bag.")
     ] = None,
-    csv: Annotated[Path | None, typer.Option(help="CSV file with one column per channel.")] = None,
+    csv: Annotated[
+        Path | None, typer.Option(help="CSV (or .parquet, .dat) file, one column per channel.")
+    ] = None,
     inputs: Annotated[
         str | None, typer.Option(help="--csv input columns, comma-separated.")
     ] = None,
@@ -117,29 +119,27 @@ def ingest_command(
     modes = [bool(names), all_, bag is not None, csv is not None]
     if sum(modes) != 1:
         raise typer.BadParameter("give exactly one of NAME..., --all, --bag or --csv")
-    if bag is not None or csv is not None:
-        if not name:
-            raise typer.BadParameter("--bag and --csv need --name")
-        if bag is not None:
-            if mapping is None:
-                raise typer.BadParameter("--bag needs --mapping")
-            entries = {name: {"bag": str(bag.absolute()), "mapping": str(mapping.absolute())}}
-        else:
-            assert csv is not None
-            if dt is None or not outputs:
-                raise typer.BadParameter("--csv needs --outputs and --dt (and usually --inputs)")
-            entries = {
-                name: _csv_entry(
-                    csv.absolute(),
-                    _split_list(inputs),
-                    _split_list(outputs),
-                    dt,
-                    _split_list(units),
-                    time,
-                    test_fraction,
-                    history,
-                )
-            }
+    if (bag is not None or csv is not None) and not name:
+        raise typer.BadParameter("--bag and --csv need --name")
+    if bag is not None and name:
+        if mapping is None:
+            raise typer.BadParameter("--bag needs --mapping")
+        entries = {name: {"bag": str(bag.absolute()), "mapping": str(mapping.absolute())}}
+    elif csv is not None and name:
+        if dt is None or not outputs:
+            raise typer.BadParameter("--csv needs --outputs and --dt (and usually --inputs)")
+        entries = {
+            name: _csv_entry(
+                csv.absolute(),
+                _split_list(inputs),
+                _split_list(outputs),
+                dt,
+                _split_list(units),
+                time,
+                test_fraction,
+                history,
+            )
+        }
     else:
         try:
             known = load_catalog(catalog)

@@ -97,6 +97,15 @@ def test_csv_ingest_with_units_and_time(tmp_path: Path, store: Path) -> None:
     assert again.exit_code == 0 and "unchanged" in again.output
 
 
+def test_parquet_file_ingests_like_a_csv(tmp_path: Path, store: Path) -> None:
+    table = tmp_path / "rig.parquet"
+    pd.DataFrame({"volt": [1.0, 2.0, 3.0], "temp": [20.0, 21.0, 22.5]}).to_parquet(table)
+    args = ["ingest", "--csv", str(table), "--inputs", "volt", "--outputs", "temp", "--dt", "1"]
+    result = runner.invoke(app, [*args, "--name", "pq", "--store", str(store)])
+    assert result.exit_code == 0, result.output
+    assert pd.read_parquet(store / "dataset=pq")["y.temp"].tolist() == [20.0, 21.0, 22.5]
+
+
 def test_bag_ingest(tmp_path: Path, store: Path) -> None:
     bag = write_bag(tmp_path / "rig.bag", "ros1", signals())
     result = runner.invoke(
