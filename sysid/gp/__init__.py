@@ -1,0 +1,21 @@
+"""Gaussian-process algebra: SE-ARD kernels, Cholesky with jitter, sparse (FITC) GPs and
+exact moment matching of Gaussian inputs.
+
+Shapes: ``B`` batch, ``N`` data, ``P`` inducing inputs, ``D`` input and ``E`` output
+dimension (one independent GP per output, all sharing the inducing inputs).
+"""
+
+from sysid.gp.kernels import SquaredExponential
+from sysid.gp.linalg import CholeskyResult, jitter_cholesky
+from sysid.gp.moment_matching import MomentMatch, moment_match
+from sysid.gp.sparse import GPPosterior, SparseGP
+
+__all__ = [
+    "CholeskyResult",
+    "GPPosterior",
+    "MomentMatch",
+    "SparseGP",
+    "SquaredExponential",
+    "jitter_cholesky",
+    "moment_match",
+]

@@ -1,0 +1,192 @@
+"""Sparse GP regression with pseudo-inputs (FITC), trained by type-II maximum likelihood."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from pyro.nn import PyroModule, PyroParam
+from torch import Tensor
+from torch.distributions import constraints
+
+from sysid.gp.kernels import SquaredExponential, se_covariance
+from sysid.gp.linalg import jitter_cholesky
+
+Callback = Callable[[int, dict[str, float]], None]
+
+
+@dataclass(frozen=True)
+class GPPosterior:
+    r"""A GP predictor in the form moment matching needs.
+
+    .. math::
+        \mu_e(x) = k_e(x, Z)\,\beta_e, \qquad
+        \sigma_e^2(x) = k_e(x, x) - k_e(x, Z)\, A_e\, k_e(Z, x)
+
+    For FITC, :math:`\beta = (K_{zz} + K_{zf}\Lambda^{-1}K_{fz})^{-1} K_{zf}\Lambda^{-1} y` and
+    :math:`A = K_{zz}^{-1} - (K_{zz} + K_{zf}\Lambda^{-1}K_{fz})^{-1}`; for a GP on pseudo data
+    :math:`(Z, \bar y)` with noise :math:`\sigma^2`, :math:`A = (K_{zz}+\sigma^2 I)^{-1}`,
+    :math:`\beta = A\bar y`.
+    """
+
+    inducing: Tensor
+    """Inducing inputs ``Z``, shape ``(P, D)``."""
+    beta: Tensor
+    """Weights, shape ``(E, P)``."""
+    precision: Tensor
+    """``A``, shape ``(E, P, P)``."""
+    lengthscale: Tensor
+    """Shape ``(E, D)``."""
+    variance: Tensor
+    """Signal variances, shape ``(E,)``."""
+    noise: Tensor
+    """Observation noise variances, shape ``(E,)`` (not part of the latent ``f``)."""
+
+    def predict(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Latent mean and variance at deterministic inputs ``x`` of shape ``(B, D)``.
+
+        Returns:
+            Mean and variance, each of shape ``(B, E)``.
+        """
+        k = se_covariance(x, self.inducing, self.lengthscale, self.variance)  # (E, B, P)
+        mean = torch.einsum("ebp,ep->be", k, self.beta)
+        reduce = torch.einsum("ebp,epq,ebq->be", k, self.precision, k)
+        return mean, (self.variance[None, :] - reduce).clamp_min(1e-12)
+
+
+class SparseGP(PyroModule):
+    """FITC sparse GP with one SE-ARD GP per output, sharing the inducing inputs.
+
+    References:
+        Snelson & Ghahramani (2006); Doerr (2021), Sec. 2.4 and appendix B.1.1.
+
+    Args:
+        inducing: initial inducing inputs, shape ``(P, D)``.
+        output_dim: ``E``.
+        noise: initial noise variance.
+        lengthscale: initial lengthscale.
+        variance: initial signal variance.
+        base_jitter: jitter always added to ``Kzz``, relative to the signal variance.
+    """
+
+    inducing: Tensor
+    """Inducing inputs ``Z``, shape ``(P, D)`` (a ``PyroParam``)."""
+    noise: Tensor
+    """Noise variances, shape ``(E,)`` (a positive ``PyroParam``)."""
+
+    def __init__(
+        self,
+        inducing: Tensor,
+        output_dim: int,
+        *,
+        noise: float = 0.1,
+        lengthscale: float = 1.0,
+        variance: float = 1.0,
+        base_jitter: float = 1e-6,
+    ) -> None:
+        super().__init__()
+        if inducing.ndim != 2:
+            raise ValueError(f"inducing inputs have shape {tuple(inducing.shape)}, expected (P, D)")
+        self.kernel = SquaredExponential(
+            inducing.shape[1], output_dim, lengthscale=lengthscale, variance=variance
+        )
+        self.inducing = PyroParam(inducing.to(torch.float64).clone())  # type: ignore[assignment]
+        self.noise = PyroParam(  # type: ignore[assignment]
+            torch.full((output_dim,), noise, dtype=torch.float64), constraints.positive
+        )
+        self.base_jitter = base_jitter
+        self.last_jitter = 0.0
+        """Total relative jitter on ``Kzz`` in the last factorization (base plus escalation)."""
+
+    def _factors(self, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """Shared pieces of likelihood and posterior: Lz, V, Lambda, La, c (per output)."""
+        if x.ndim != 2 or y.ndim != 2 or x.shape[0] != y.shape[0]:
+            raise ValueError(f"x {tuple(x.shape)} and y {tuple(y.shape)} must be (N, D) and (N, E)")
+        z = self.inducing
+        kzz = self.kernel(z, z)  # (E, P, P)
+        # jitter: a base 1e-6 relative keeps cond(Kzz) near 1e6 even for clustered inducing
+        # inputs; without it beta and A grow to 1e11 and moment matching cancels catastrophically
+        eye = torch.eye(z.shape[0], dtype=z.dtype)
+        kzz = kzz + self.base_jitter * self.kernel.variance[:, None, None] * eye
+        chol = jitter_cholesky(kzz, jitter=1e-6)
+        self.last_jitter = self.base_jitter + chol.jitter
+        lz = chol.factor
+        kzf = self.kernel(z, x)  # (E, P, N)
+        v = torch.linalg.solve_triangular(lz, kzf, upper=False)  # (E, P, N)
+        lam = (self.kernel.diag(x) - (v * v).sum(-2)).clamp_min(0.0) + self.noise[:, None]  # (E, N)
+        vs = v / lam.sqrt()[:, None, :]
+        la = jitter_cholesky(eye + vs @ vs.transpose(-1, -2)).factor
+        rhs = (v @ (y.T / lam)[..., None]).squeeze(-1)  # (E, P)
+        c = torch.linalg.solve_triangular(la, rhs[..., None], upper=False).squeeze(-1)
+        return lz, v, lam, la, c
+
+    def log_marginal_likelihood(self, x: Tensor, y: Tensor) -> Tensor:
+        """FITC log marginal likelihood, summed over outputs.
+
+        Args:
+            x: inputs, shape ``(N, D)``.
+            y: targets, shape ``(N, E)``.
+        """
+        _, _, lam, la, c = self._factors(x, y)
+        fit = (y.T**2 / lam).sum(-1) - (c * c).sum(-1)
+        logdet = 2 * la.diagonal(dim1=-2, dim2=-1).log().sum(-1) + lam.log().sum(-1)
+        return -0.5 * (fit + logdet + x.shape[0] * math.log(2 * math.pi)).sum()
+
+    def posterior(self, x: Tensor, y: Tensor) -> GPPosterior:
+        """The predictor given training inputs ``(N, D)`` and targets ``(N, E)``; differentiable."""
+        lz, _, _, la, c = self._factors(x, y)
+        eye = torch.eye(lz.shape[-1], dtype=lz.dtype)
+        lz_inv = torch.linalg.solve_triangular(lz, eye.expand_as(lz), upper=False)
+        la_inv = torch.linalg.solve_triangular(la, eye.expand_as(la), upper=False)
+        w = la_inv @ lz_inv  # A^{-1/2}-style factor: Sigma = (Lz La)^{-T}(Lz La)^{-1}
+        beta = (w.transpose(-1, -2) @ c[..., None]).squeeze(-1)
+        precision = lz_inv.transpose(-1, -2) @ lz_inv - w.transpose(-1, -2) @ w
+        return GPPosterior(
+            inducing=self.inducing,
+            beta=beta,
+            precision=precision,
+            lengthscale=self.kernel.lengthscale,
+            variance=self.kernel.variance,
+            noise=self.noise,
+        )
+
+    def fit(
+        self,
+        x: Tensor,
+        y: Tensor,
+        *,
+        num_steps: int = 200,
+        callback: Callback | None = None,
+    ) -> list[float]:
+        """Maximize the log marginal likelihood with L-BFGS (strong Wolfe line search).
+
+        Args:
+            x: inputs, shape ``(N, D)``.
+            y: targets, shape ``(N, E)``.
+            num_steps: L-BFGS iterations.
+            callback: called as ``callback(step, {"loss": ..., "jitter": ...})``.
+
+        Returns:
+            The loss (negative log marginal likelihood per datum) after each step.
+        """
+        optimizer = torch.optim.LBFGS(
+            self.parameters(), lr=1.0, max_iter=1, line_search_fn="strong_wolfe"
+        )
+        losses: list[float] = []
+
+        def closure() -> Tensor:
+            optimizer.zero_grad()
+            loss = -self.log_marginal_likelihood(x, y) / x.shape[0]
+            loss.backward()  # type: ignore[no-untyped-call]
+            return loss
+
+        for step in range(num_steps):
+            loss = float(optimizer.step(closure).detach())  # type: ignore[no-untyped-call]
+            if not math.isfinite(loss):
+                raise FloatingPointError(f"GP training diverged at step {step}: loss {loss}")
+            losses.append(loss)
+            if callback is not None:
+                callback(step, {"loss": loss, "jitter": self.last_jitter})
+        return losses
