@@ -183,6 +183,69 @@ def datasets_show(name: str, store: StoreOption = DEFAULT_STORE) -> None:
         console.print(line, soft_wrap=True, highlight=False, markup=False)
 
 
+bench_app = typer.Typer(help="Benchmarks that print and write JSON.", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+
+DATASET_GROUPS = {
+    "real": ["actuator", "ballbeam", "drive", "furnace", "dryer"],
+    "synthetic": [f"synthetic{k}" for k in range(1, 6)],
+}
+DATASET_GROUPS["all"] = DATASET_GROUPS["real"] + DATASET_GROUPS["synthetic"]
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``5`` means seeds 1..5; ``1,2,3`` lists them."""
+    try:
+        if "," not in text:
+            return list(range(1, int(text) + 1))
+        return [int(s) for s in _split_list(text)]
+    except ValueError as error:
+        raise typer.BadParameter(f"'{text}' is not a count or a comma-separated list") from error
+
+
+@bench_app.command("sysid")
+def bench_sysid(
+    datasets: Annotated[
+        str, typer.Option(help="Comma-separated names, or a group: real, synthetic, all.")
+    ] = "real",
+    models: Annotated[str, typer.Option(help="Comma-separated: arx, gp-narx.")] = "arx,gp-narx",
+    seeds: Annotated[str, typer.Option(help="A count N (seeds 1..N) or a list '1,2,3'.")] = "5",
+    json_path: Annotated[Path, typer.Option("--json", help="Output JSON file.")] = Path(
+        "bench/sysid.json"
+    ),
+    store: StoreOption = DEFAULT_STORE,
+) -> None:
+    """Train and free-simulate models over datasets and seeds; write JSON, markdown and HTML."""
+    from pipelines.bench_sysid import markdown_table, run_benchmark
+    from sysid.data import read_dataset
+    from sysid.models import MODEL_NAMES
+
+    names = [n for part in _split_list(datasets) for n in DATASET_GROUPS.get(part, [part])]
+    model_names = _split_list(models)
+    if unknown := [m for m in model_names if m not in MODEL_NAMES]:
+        raise typer.BadParameter(f"unknown models {unknown} (known: {', '.join(MODEL_NAMES)})")
+    seed_list = parse_seeds(seeds)
+    try:
+        catalog = load_catalog(CATALOG)
+        if missing := [n for n in names if n not in list_datasets(store)]:
+            if unknown_names := [n for n in missing if n not in catalog]:
+                raise DataError(CATALOG, f"no datasets {unknown_names} in the store or catalog")
+            run_ingest({n: catalog[n] for n in missing}, store)
+        loaded = [read_dataset(store, n) for n in names]
+    except DataError as error:
+        _fail(error)
+    with console.status("benchmark") as status:
+        result = run_benchmark(
+            loaded,
+            model_names,
+            seed_list,
+            json_path,
+            progress=lambda text: status.update(f"benchmark: {text}"),
+        )
+    console.print(markdown_table(result["summary"]), soft_wrap=True, markup=False)
+    console.print(f"wrote {json_path}, {json_path.with_suffix('.md')} and figures", soft_wrap=True)
+
+
 @app.command("demo")
 def demo(store: StoreOption = DEFAULT_STORE) -> None:
     """The main job on embedded defaults: ingest the whole catalog, print a summary."""

@@ -43,3 +43,11 @@ def small_dataset() -> Dataset:
         description="a made-up dataset",
         info={"note": "test"},
     )
+
+
+@pytest.fixture(autouse=True)
+def _fresh_pyro_state() -> None:
+    """Pyro's global param store starts empty in every test."""
+    import pyro
+
+    pyro.clear_param_store()

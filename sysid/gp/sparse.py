@@ -157,36 +157,53 @@ class SparseGP(PyroModule):
         x: Tensor,
         y: Tensor,
         *,
-        num_steps: int = 200,
+        num_steps: int = 300,
+        snr_max: float | None = None,
+        lengthscale_max: float | None = None,
         callback: Callback | None = None,
     ) -> list[float]:
-        """Maximize the log marginal likelihood with L-BFGS (strong Wolfe line search).
+        """Maximize the log marginal likelihood over all parameters with L-BFGS.
 
         Args:
             x: inputs, shape ``(N, D)``.
             y: targets, shape ``(N, E)``.
-            num_steps: L-BFGS iterations.
-            callback: called as ``callback(step, {"loss": ..., "jitter": ...})``.
+            num_steps: L-BFGS iterations (strong Wolfe line search; at most 1.25 evaluations each).
+            snr_max: if given, PILCO's penalty ``(log(snr) / log(snr_max))^30`` per output on the
+                signal-to-noise ratio ``sigma_f / sigma_n`` keeps the noise from collapsing.
+            lengthscale_max: if given, the same penalty on ``l / std(x)`` keeps lengthscales of
+                irrelevant inputs from growing without bound (``l^2`` overflows near 1e154).
+            callback: called as ``callback(evaluation, {"loss": ..., "jitter": ...})``.
 
         Returns:
-            The loss (negative log marginal likelihood per datum) after each step.
+            The loss (negative log marginal likelihood per datum) at each evaluation.
         """
         optimizer = torch.optim.LBFGS(
-            self.parameters(), lr=1.0, max_iter=1, line_search_fn="strong_wolfe"
+            self.parameters(),
+            lr=1.0,
+            max_iter=num_steps,
+            history_size=50,
+            tolerance_grad=1e-9,
+            tolerance_change=1e-12,
+            line_search_fn="strong_wolfe",
         )
         losses: list[float] = []
 
         def closure() -> Tensor:
             optimizer.zero_grad()
             loss = -self.log_marginal_likelihood(x, y) / x.shape[0]
+            if snr_max is not None:
+                log_snr = 0.5 * (self.kernel.variance / self.noise).log()
+                loss = loss + ((log_snr / math.log(snr_max)) ** 30).sum()
+            if lengthscale_max is not None:
+                log_ratio = (self.kernel.lengthscale / x.std(0).clamp_min(1e-12)).log()
+                loss = loss + ((log_ratio / math.log(lengthscale_max)) ** 30).sum()
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"GP training diverged at evaluation {len(losses)}")
             loss.backward()  # type: ignore[no-untyped-call]
+            losses.append(float(loss.detach()))
+            if callback is not None:
+                callback(len(losses) - 1, {"loss": losses[-1], "jitter": self.last_jitter})
             return loss
 
-        for step in range(num_steps):
-            loss = float(optimizer.step(closure).detach())  # type: ignore[no-untyped-call]
-            if not math.isfinite(loss):
-                raise FloatingPointError(f"GP training diverged at step {step}: loss {loss}")
-            losses.append(loss)
-            if callback is not None:
-                callback(step, {"loss": loss, "jitter": self.last_jitter})
+        optimizer.step(closure)  # type: ignore[no-untyped-call]
         return losses

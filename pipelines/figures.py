@@ -1,0 +1,56 @@
+"""Plotly figures for people who would rather look than read."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import plotly.graph_objects as go
+from plotly.subplots import make_subplots
+
+from sysid.evaluate import TestPrediction
+
+
+def prediction_figure(
+    title: str, predictions: list[TestPrediction], outputs: list[str]
+) -> go.Figure:
+    """Measured test outputs with the free-simulation mean +/- 2 std, one row per output."""
+    figure = make_subplots(rows=len(outputs), cols=1, shared_xaxes=True, subplot_titles=outputs)
+    for p in predictions:
+        for k in range(len(outputs)):
+            row = k + 1
+            upper = p.mean[:, k] + 2 * p.std[:, k]
+            lower = p.mean[:, k] - 2 * p.std[:, k]
+            band = dict(mode="lines", line={"width": 0}, showlegend=False, hoverinfo="skip")
+            figure.add_trace(go.Scatter(x=p.t, y=upper, **band), row=row, col=1)
+            figure.add_trace(
+                go.Scatter(
+                    x=p.t, y=lower, fill="tonexty", fillcolor="rgba(31,119,180,0.2)", **band
+                ),
+                row=row,
+                col=1,
+            )
+            figure.add_trace(
+                go.Scatter(
+                    x=p.t, y=p.mean[:, k], name=f"{p.experiment} mean", line={"color": "#1f77b4"}
+                ),
+                row=row,
+                col=1,
+            )
+            figure.add_trace(
+                go.Scatter(
+                    x=p.t, y=p.y[:, k], name=f"{p.experiment} measured", line={"color": "black"}
+                ),
+                row=row,
+                col=1,
+            )
+    figure.update_layout(title=title, height=300 * len(outputs), template="plotly_white")
+    return figure
+
+
+def write_html(figure: go.Figure, path: Path) -> Path:
+    """Write an HTML file that loads plotly.min.js from its own folder (no network needed)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".html.tmp")
+    figure.write_html(tmp, include_plotlyjs="directory", full_html=True)
+    tmp.replace(path)
+    return path

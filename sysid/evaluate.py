@@ -1,0 +1,120 @@
+"""Free-simulation evaluation on a dataset's test experiments, in original units.
+
+Each test experiment is simulated from its first ``L = max(L_u, L_y)`` measured outputs
+with the model's own predictions fed back; inputs and outputs are normalized with the
+training statistics and predictions un-normalized. Metrics pool the predicted samples
+(``t >= L``) of all test experiments:
+
+- ``rmse``: root mean squared error over samples and outputs;
+- ``nll``: Gaussian negative log predictive density per sample (summed over outputs);
+- ``coverage95``: share of (sample, output) pairs inside mean +/- 1.96 std.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import Tensor
+
+from sysid.data import Dataset, Experiment, Normalization
+from sysid.simulate import Predictive
+
+Recording = tuple[Tensor, Tensor]
+
+
+class Simulator(Protocol):
+    """What evaluation needs of a model."""
+
+    @property
+    def lag(self) -> int: ...
+
+    def simulate(self, u: Tensor, y_init: Tensor) -> Predictive: ...
+
+
+@dataclass(frozen=True)
+class Metrics:
+    rmse: float
+    nll: float
+    coverage95: float
+
+
+@dataclass(frozen=True)
+class TestPrediction:
+    """One test experiment's prediction in original units."""
+
+    experiment: str
+    t: NDArray[np.float64]
+    """Time, shape ``(T,)``."""
+    y: NDArray[np.float64]
+    """Measured outputs, shape ``(T, Dy)``."""
+    mean: NDArray[np.float64]
+    """Predictive mean, shape ``(T, Dy)``."""
+    std: NDArray[np.float64]
+    """Predictive standard deviation, shape ``(T, Dy)``."""
+    lag: int
+    """Rows before ``lag`` are the given initial outputs."""
+
+
+def normalized(experiment: Experiment, norm: Normalization) -> Recording:
+    """Inputs ``(T, Du)`` and outputs ``(T, Dy)``, float64, in training-normalized units."""
+    u = (experiment.u - norm.u_mean) / norm.u_std
+    y = (experiment.y - norm.y_mean) / norm.y_std
+    return torch.as_tensor(u, dtype=torch.float64), torch.as_tensor(y, dtype=torch.float64)
+
+
+def training_recordings(dataset: Dataset) -> list[Recording]:
+    """The dataset's training experiments, normalized, checked for length."""
+    norm = dataset.normalization
+    lag = max(dataset.protocol.history_u, dataset.protocol.history_y)
+    recordings = []
+    for e in dataset.split("train"):
+        if e.num_samples <= lag:
+            raise ValueError(
+                f"dataset '{dataset.name}': experiment '{e.name}' has {e.num_samples} samples, "
+                f"too few for the history {lag}"
+            )
+        recordings.append(normalized(e, norm))
+    return recordings
+
+
+def predict_test(model: Simulator, dataset: Dataset) -> list[TestPrediction]:
+    """Free simulation of every test experiment."""
+    norm = dataset.normalization
+    predictions = []
+    for e in dataset.split("test"):
+        if e.num_samples <= model.lag:
+            raise ValueError(
+                f"dataset '{dataset.name}': test experiment '{e.name}' has "
+                f"{e.num_samples} samples, "
+                f"too few for the history {model.lag}"
+            )
+        u, y = normalized(e, norm)
+        with torch.no_grad():
+            pred = model.simulate(u, y[: model.lag])
+        mean = pred.mean.numpy() * norm.y_std + norm.y_mean
+        std = np.sqrt(pred.var.numpy()) * norm.y_std
+        if not (np.isfinite(mean).all() and np.isfinite(std).all()):
+            raise FloatingPointError(
+                f"dataset '{dataset.name}': non-finite prediction on '{e.name}'"
+            )
+        predictions.append(TestPrediction(e.name, e.t, e.y, mean, std, model.lag))
+    return predictions
+
+
+def metrics(predictions: list[TestPrediction]) -> Metrics:
+    """RMSE, NLL per sample and 95 % coverage over the predicted samples."""
+    y = np.concatenate([p.y[p.lag :] for p in predictions])
+    mean = np.concatenate([p.mean[p.lag :] for p in predictions])
+    std = np.concatenate([p.std[p.lag :] for p in predictions])
+    err = y - mean
+    nll = 0.5 * ((err / std) ** 2 + np.log(2 * math.pi * std**2))
+    return Metrics(
+        rmse=float(np.sqrt(np.mean(err**2))),
+        nll=float(nll.sum(axis=1).mean()),
+        coverage95=float(np.mean(np.abs(err) <= 1.96 * std)),
+    )

@@ -1,0 +1,41 @@
+"""The dynamics models the benchmark knows, built by name with one default configuration."""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+from torch import Tensor
+
+from sysid.arx import ARX
+from sysid.gp.sparse import Callback
+from sysid.narx import GPNARX, Recording
+from sysid.simulate import Predictive
+
+
+class SysidModel(Protocol):
+    """A model trained on normalized recordings and simulated freely."""
+
+    @property
+    def lag(self) -> int: ...
+
+    def fit(
+        self, recordings: list[Recording], *, callback: Callback | None = None
+    ) -> list[float]: ...
+
+    def simulate(self, u: Tensor, y_init: Tensor) -> Predictive: ...
+
+
+MODEL_NAMES = ("arx", "gp-narx")
+
+
+def make_model(name: str, history_u: int, history_y: int, *, seed: int) -> SysidModel:
+    """A fresh model with the default configuration.
+
+    Raises:
+        ValueError: for an unknown model name.
+    """
+    if name == "arx":
+        return ARX(history_u, history_y)
+    if name == "gp-narx":
+        return GPNARX(history_u, history_y, num_inducing=100, num_steps=300, seed=seed)
+    raise ValueError(f"unknown model '{name}' (known: {', '.join(MODEL_NAMES)})")
