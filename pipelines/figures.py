@@ -7,11 +7,11 @@ from pathlib import Path
 import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
-from sysid.evaluate import TestPrediction
+from sysid.evaluate import ExperimentPrediction
 
 
 def prediction_figure(
-    title: str, predictions: list[TestPrediction], outputs: list[str]
+    title: str, predictions: list[ExperimentPrediction], outputs: list[str]
 ) -> go.Figure:
     """Measured test outputs with the free-simulation mean +/- 2 std, one row per output."""
     figure = make_subplots(rows=len(outputs), cols=1, shared_xaxes=True, subplot_titles=outputs)

@@ -44,7 +44,7 @@ class Metrics:
 
 
 @dataclass(frozen=True)
-class TestPrediction:
+class ExperimentPrediction:
     """One test experiment's prediction in original units."""
 
     experiment: str
@@ -82,7 +82,7 @@ def training_recordings(dataset: Dataset) -> list[Recording]:
     return recordings
 
 
-def predict_test(model: Simulator, dataset: Dataset) -> list[TestPrediction]:
+def predict_test(model: Simulator, dataset: Dataset) -> list[ExperimentPrediction]:
     """Free simulation of every test experiment."""
     norm = dataset.normalization
     predictions = []
@@ -102,11 +102,11 @@ def predict_test(model: Simulator, dataset: Dataset) -> list[TestPrediction]:
             raise FloatingPointError(
                 f"dataset '{dataset.name}': non-finite prediction on '{e.name}'"
             )
-        predictions.append(TestPrediction(e.name, e.t, e.y, mean, std, model.lag))
+        predictions.append(ExperimentPrediction(e.name, e.t, e.y, mean, std, model.lag))
     return predictions
 
 
-def metrics(predictions: list[TestPrediction]) -> Metrics:
+def metrics(predictions: list[ExperimentPrediction]) -> Metrics:
     """RMSE, NLL per sample and 95 % coverage over the predicted samples."""
     y = np.concatenate([p.y[p.lag :] for p in predictions])
     mean = np.concatenate([p.mean[p.lag :] for p in predictions])

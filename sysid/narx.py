@@ -51,6 +51,9 @@ class GPNARX:
         history_y: ``L_y``.
         num_inducing: ``P`` (the benchmark uses 100).
         num_steps: L-BFGS iterations of type-II maximum likelihood.
+        snr_max: PILCO's signal-to-noise curb (``None``: plain maximum likelihood).
+        lengthscale_max: PILCO's lengthscale curb relative to the input spread (``None``: off).
+        jitter: base jitter on ``Kzz`` relative to the signal variance (escalated if needed).
         seed: seeds the choice of initial inducing inputs.
     """
 
@@ -60,10 +63,15 @@ class GPNARX:
         history_y: int,
         *,
         num_inducing: int = 100,
-        num_steps: int = 200,
+        num_steps: int = 300,
+        snr_max: float | None = 500.0,
+        lengthscale_max: float | None = 100.0,
+        jitter: float = 1e-6,
         seed: int = 0,
     ) -> None:
+        self.jitter = jitter
         self.history_u, self.history_y = history_u, history_y
+        self.snr_max, self.lengthscale_max = snr_max, lengthscale_max
         self.num_inducing, self.num_steps, self.seed = num_inducing, num_steps, seed
         self.gp: SparseGP | None = None
         self.posterior: GPPosterior | None = None
@@ -81,11 +89,18 @@ class GPNARX:
         x, y = stack_regressors(recordings, self.history_u, self.history_y)
         generator = torch.Generator().manual_seed(self.seed)
         chosen = torch.randperm(x.shape[0], generator=generator)[: self.num_inducing]
-        self.gp = SparseGP(x[chosen].clone(), y.shape[1], noise=0.1, lengthscale=1.0)
+        self.gp = SparseGP(
+            x[chosen].clone(), y.shape[1], noise=0.1, lengthscale=1.0, base_jitter=self.jitter
+        )
         # PILCO's hyperparameter curb: FITC alone drives the noise to ~1e-5 and the
         # lengthscales of irrelevant inputs past 1e150, and free simulation then diverges
         losses = self.gp.fit(
-            x, y, num_steps=self.num_steps, snr_max=500.0, lengthscale_max=100.0, callback=callback
+            x,
+            y,
+            num_steps=self.num_steps,
+            snr_max=self.snr_max,
+            lengthscale_max=self.lengthscale_max,
+            callback=callback,
         )
         with torch.no_grad():
             self.posterior = _detached(self.gp.posterior(x, y))

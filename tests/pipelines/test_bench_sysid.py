@@ -1,0 +1,58 @@
+"""The sysid benchmark writes rows, a summary, a Table 2 style table and figures."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import typer
+
+from pipelines.bench_sysid import markdown_table, run_benchmark
+from pipelines.cli import parse_seeds
+from sysid.data import build_dataset, load_catalog
+from tests.conftest import CATALOG, RAW
+
+
+def test_benchmark_outputs(tmp_path: Path) -> None:
+    dataset = build_dataset("synthetic3", load_catalog(CATALOG)["synthetic3"], RAW)
+    out = tmp_path / "bench.json"
+    result = run_benchmark([dataset], ["arx", "gp-narx"], [1, 2], out)
+    saved = json.loads(out.read_text())
+    assert saved == json.loads(json.dumps(result))
+    assert len(saved["rows"]) == 4
+    for row in saved["rows"]:
+        assert set(row) == {
+            "dataset",
+            "model",
+            "seed",
+            "rmse",
+            "nll",
+            "coverage95",
+            "train_seconds",
+            "predict_seconds",
+        }
+        assert row["rmse"] > 0 and 0 <= row["coverage95"] <= 1
+    gp = [r for r in saved["rows"] if r["model"] == "gp-narx"]
+    assert max(r["rmse"] for r in gp) < 0.5  # Table 1: GP-NARX 0.157 on system 3
+    summary = {(s["dataset"], s["model"]): s for s in saved["summary"]}
+    assert summary["synthetic3", "arx"]["rmse_std"] == 0.0  # least squares has no seed
+    table = out.with_suffix(".md").read_text()
+    assert table.splitlines()[0] == "| dataset | arx | gp-narx |" and "**" in table
+    assert (tmp_path / "bench-figures" / "synthetic3-gp-narx.html").stat().st_size > 1000
+    assert (tmp_path / "bench-figures" / "plotly.min.js").exists()
+
+
+def test_markdown_marks_the_best_per_row() -> None:
+    summary = [
+        {"dataset": "a", "model": "m1", "rmse_mean": 1.0, "rmse_std": 0.1},
+        {"dataset": "a", "model": "m2", "rmse_mean": 0.5, "rmse_std": 0.2},
+    ]
+    assert "| a | 1.000 (0.100) | **0.500 (0.200)** |" in markdown_table(summary)
+
+
+def test_seed_shorthands() -> None:
+    assert parse_seeds("5") == [1, 2, 3, 4, 5]
+    assert parse_seeds("404,931") == [404, 931]
+    with pytest.raises(typer.BadParameter):
+        parse_seeds("many")

@@ -1,0 +1,64 @@
+"""Evaluation in original units and its bad-input errors."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from sysid.data import DataError, Dataset, Protocol
+from sysid.evaluate import ExperimentPrediction, metrics, predict_test, training_recordings
+from sysid.simulate import Predictive
+from tests.conftest import make_experiment
+
+
+def test_metrics_closed_form() -> None:
+    y = np.array([[0.0], [1.0], [2.0], [3.0]])
+    mean = np.array([[0.0], [1.0], [2.5], [2.0]])
+    std = np.array([[1.0], [1.0], [1.0], [0.5]])
+    score = metrics([ExperimentPrediction("e", np.arange(4.0), y, mean, std, lag=1)])
+    assert math.isclose(score.rmse, math.sqrt((0 + 0.25 + 1) / 3))
+    nll = [
+        0.5 * (e**2 / s**2 + math.log(2 * math.pi * s**2)) for e, s in ((0, 1), (0.5, 1), (1, 0.5))
+    ]
+    assert math.isclose(score.nll, sum(nll) / 3)
+    assert math.isclose(score.coverage95, 2 / 3)  # the last error is 2 std
+
+
+class Persistence:
+    """Predicts the last given output forever, with unit variance (normalized units)."""
+
+    lag = 2
+
+    def simulate(self, u: torch.Tensor, y_init: torch.Tensor) -> Predictive:
+        mean = y_init[-1:].expand(u.shape[0], -1).clone()
+        mean[: self.lag] = y_init
+        return Predictive(mean=mean, var=torch.ones_like(mean))
+
+
+def test_predictions_are_in_original_units(small_dataset: Dataset) -> None:
+    (pred,) = predict_test(Persistence(), small_dataset)
+    test = small_dataset.split("test")[0]
+    norm = small_dataset.normalization
+    np.testing.assert_allclose(pred.mean[2:, 0], test.y[1, 0])
+    np.testing.assert_allclose(pred.std[:, 0], norm.y_std[0])
+
+
+def test_too_few_samples_for_the_history_is_refused(small_dataset: Dataset) -> None:
+    short = Dataset("short", small_dataset.experiments, Protocol(history_u=25, history_y=1))
+    with pytest.raises(ValueError, match="'train' has 20 samples, too few for the history 25"):
+        training_recordings(short)
+
+
+def test_nan_inputs_and_mismatched_channels_are_refused_at_the_dataset() -> None:
+    with pytest.raises(DataError, match="NaN/Inf"):
+        dataclasses.replace(make_experiment(), u=np.full((20, 2), np.nan))
+    train = make_experiment()
+    test = dataclasses.replace(
+        make_experiment("test", "test"), inputs=train.inputs[:1], u=np.zeros((20, 1))
+    )
+    with pytest.raises(DataError, match="channels/period"):
+        Dataset("d", (train, test), Protocol(1, 1))
