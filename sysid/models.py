@@ -8,6 +8,7 @@ from torch import Tensor
 
 from sysid.arx import ARX
 from sysid.gp.sparse import Callback
+from sysid.msgp import MSGP
 from sysid.narx import GPNARX, Recording
 from sysid.simulate import Predictive
 
@@ -25,7 +26,7 @@ class SysidModel(Protocol):
     def simulate(self, u: Tensor, y_init: Tensor) -> Predictive: ...
 
 
-MODEL_NAMES = ("arx", "gp-narx")
+MODEL_NAMES = ("arx", "gp-narx", "msgp")
 
 
 def make_model(name: str, history_u: int, history_y: int, *, seed: int) -> SysidModel:
@@ -38,4 +39,6 @@ def make_model(name: str, history_u: int, history_y: int, *, seed: int) -> Sysid
         return ARX(history_u, history_y)
     if name == "gp-narx":
         return GPNARX(history_u, history_y, num_inducing=100, num_steps=300, seed=seed)
+    if name == "msgp":
+        return MSGP(history_u, history_y, num_inducing=100, num_steps=150, lr=0.01, seed=seed)
     raise ValueError(f"unknown model '{name}' (known: {', '.join(MODEL_NAMES)})")

@@ -84,7 +84,7 @@ def moment_match(posterior: GPPosterior, mean: Tensor, cov: Tensor) -> MomentMat
     )  # (B, E, P)
     bq = beta[None] * log_q.exp()  # (B, E, P)
     out_mean = bq.sum(-1)
-    input_cov = cov @ torch.einsum("bep,bepd->bde", bq, sol)  # (B, D, E)
+    input_cov = cov @ (bq[..., None] * sol).sum(-2).transpose(-1, -2)  # (B, D, E)
 
     # second moments
     inv_lam = 1 / lam  # (E, D)
@@ -94,9 +94,13 @@ def moment_match(posterior: GPPosterior, mean: Tensor, cov: Tensor) -> MomentMat
     t = torch.linalg.solve(r, cov[:, None, None].expand_as(r))  # R^{-1} Sigma, symmetric
     t = 0.5 * (t + t.transpose(-1, -2))
     _, logdet_r = torch.linalg.slogdet(r)  # (B, E, E)
-    own = torch.einsum("bapd,bacdk,bapk->bacp", zeta, t, zeta)
-    other = torch.einsum("bcqd,bacdk,bcqk->bacq", zeta, t, zeta)
-    cross = torch.einsum("bapd,bacdk,bcqk->bacpq", zeta, t, zeta)
+    # quadratic forms in zeta_a T_ab zeta_b, as batched matmuls (einsum's path search
+    # costs more than the arithmetic at these sizes, once per time step)
+    zeta_a, zeta_b = zeta[:, :, None], zeta[:, None]  # (B, E, 1, P, D), (B, 1, E, P, D)
+    ta = zeta_a @ t  # (B, E, E, P, D)
+    own = (ta * zeta_a).sum(-1)  # (B, E, E, P)
+    other = ((zeta_b @ t) * zeta_b).sum(-1)  # (B, E, E, P)
+    cross = ta @ zeta_b.transpose(-1, -2)  # (B, E, E, P, P)
     log_qq = (
         log_k[:, :, None, :, None]
         + log_k[:, None, :, None, :]
@@ -104,9 +108,9 @@ def moment_match(posterior: GPPosterior, mean: Tensor, cov: Tensor) -> MomentMat
         + 0.5 * (own[..., :, None] + other[..., None, :] + 2 * cross)
     )  # (B, E, E, P, P)
     qq = log_qq.exp()
-    second = torch.einsum("bacpq,ap,cq->bac", qq, beta, beta)
+    second = ((qq @ beta[None, None, :, :, None]).squeeze(-1) * beta[None, :, None, :]).sum(-1)
     diag_qq = qq.diagonal(dim1=1, dim2=2).permute(0, 3, 1, 2)  # (B, E, P, P)
-    expected_var = sf2[None] - torch.einsum("epq,bepq->be", posterior.precision, diag_qq)
+    expected_var = sf2[None] - (posterior.precision[None] * diag_qq).sum((-1, -2))
     out_cov = second - out_mean[:, :, None] * out_mean[:, None, :] + torch.diag_embed(expected_var)
     out_cov = 0.5 * (out_cov + out_cov.transpose(-1, -2))
     if num_out != out_mean.shape[-1]:  # pragma: no cover - shapes tie by construction

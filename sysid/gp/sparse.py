@@ -51,8 +51,8 @@ class GPPosterior:
             Mean and variance, each of shape ``(B, E)``.
         """
         k = se_covariance(x, self.inducing, self.lengthscale, self.variance)  # (E, B, P)
-        mean = torch.einsum("ebp,ep->be", k, self.beta)
-        reduce = torch.einsum("ebp,epq,ebq->be", k, self.precision, k)
+        mean = (k @ self.beta[..., None]).squeeze(-1).T
+        reduce = ((k @ self.precision) * k).sum(-1).T
         return mean, (self.variance[None, :] - reduce).clamp_min(1e-12)
 
 

@@ -1,0 +1,199 @@
+r"""MSGP: a latent autoregressive GP trained on whole-trajectory predictions.
+
+The latent, noise-free output :math:`x_t` follows a GP on its own history and the inputs,
+parametrized by pseudo data (inducing inputs :math:`\bar X` and targets :math:`\bar y`);
+observations add noise:
+
+.. math::
+    x_t = f(x_{t-1}, \dots, x_{t-L_y}, u_{t-1}, \dots, u_{t-L_u}) + \epsilon_t,\quad
+    \epsilon_t \sim \mathcal N(0, \Sigma_x), \qquad y_t = x_t + \gamma_t,\quad
+    \gamma_t \sim \mathcal N(0, \Sigma_y)
+
+    f(x) \mid \bar X, \bar y \sim \mathcal N\big(k(x)^\top K^{-1}\bar y,\;
+        k(x, x) - k(x)^\top K^{-1} k(x)\big), \quad K = K_{\bar X \bar X} + \Sigma_x
+
+The loss is the negative log-likelihood of every observed trajectory under the
+moment-matched predictive marginals (free simulation from the first ``L`` outputs, eq. 65)
+plus the complexity penalty :math:`\tfrac12 \log|K|` (eqs. 69-70; written with the sign
+that penalizes complexity, as in the log marginal likelihood, eq. 68). As a Pyro program:
+the parameters are ``PyroParam``s, each trajectory's observations one ``pyro.sample``
+site under its marginals, the penalty a ``pyro.factor``; the empty guide makes the ELBO
+the log-likelihood, so maximizing it is maximum likelihood.
+
+References:
+    Doerr et al. (2017), "Optimizing long-term predictions for model-based policy search";
+    Doerr (2021), Sec. 7.1, eqs. 65-79, appendix B.1.1 (v).
+"""
+
+from __future__ import annotations
+
+import pyro
+import pyro.distributions as dist
+import torch
+from pyro.nn import PyroModule, PyroParam
+from torch import Tensor
+from torch.distributions import constraints
+
+from sysid.gp import GPPosterior, SquaredExponential, jitter_cholesky
+from sysid.gp.sparse import Callback
+from sysid.narx import GPNARX, Recording, gp_step
+from sysid.simulate import Predictive, free_simulation
+
+
+class _EmptyGuide(PyroModule):
+    """Maximum likelihood: no latent sample sites to approximate."""
+
+    def forward(self, recordings: list[Recording]) -> None:
+        return None
+
+
+class MSGP(PyroModule):
+    """Multi-step GP model.
+
+    Args:
+        history_u: ``L_u``.
+        history_y: ``L_y``.
+        num_inducing: ``P`` pseudo inputs (the benchmark uses 100).
+        num_steps: Adam steps on the trajectory likelihood.
+        lr: Adam learning rate.
+        init_steps: L-BFGS steps of the sparse GP-NARX that initializes the model.
+        seed: seeds the initialization.
+        jitter: base relative jitter on ``K``.
+    """
+
+    inducing: Tensor
+    """Pseudo inputs, shape ``(P, D)``."""
+    targets: Tensor
+    """Pseudo targets, shape ``(P, Dy)``."""
+    process_noise: Tensor
+    """``Sigma_x`` diagonal, shape ``(Dy,)``."""
+    obs_noise: Tensor
+    """``Sigma_y`` diagonal, shape ``(Dy,)``."""
+
+    def __init__(
+        self,
+        history_u: int,
+        history_y: int,
+        *,
+        num_inducing: int = 100,
+        num_steps: int = 300,
+        lr: float = 0.01,
+        init_steps: int = 300,
+        seed: int = 0,
+        jitter: float = 1e-6,
+    ) -> None:
+        super().__init__()
+        self.history_u, self.history_y = history_u, history_y
+        self.num_inducing, self.num_steps, self.lr = num_inducing, num_steps, lr
+        self.init_steps, self.seed, self.jitter = init_steps, seed, jitter
+        self.kernel: SquaredExponential | None = None
+
+    @property
+    def lag(self) -> int:
+        return max(self.history_u, self.history_y)
+
+    def initialize(self, recordings: list[Recording]) -> None:
+        """Start from a sparse GP-NARX trained on the observations (appendix B.1.1 (v))."""
+        narx = GPNARX(
+            self.history_u,
+            self.history_y,
+            num_inducing=self.num_inducing,
+            num_steps=self.init_steps,
+            seed=self.seed,
+        )
+        narx.fit(recordings)
+        post = narx.posterior
+        assert post is not None  # fit sets it
+        dim, out = post.lengthscale.shape[1], post.lengthscale.shape[0]
+        self.kernel = SquaredExponential(dim, out)
+        self.kernel.lengthscale = post.lengthscale.clone()
+        self.kernel.variance = post.variance.clone()
+        with torch.no_grad():
+            mean_at_inducing, _ = post.predict(post.inducing)
+        self.inducing = PyroParam(post.inducing.clone())  # type: ignore[assignment]
+        self.targets = PyroParam(mean_at_inducing.clone())  # type: ignore[assignment]
+        half = (post.noise / 2).clone()
+        self.process_noise = PyroParam(half, constraints.positive)  # type: ignore[assignment]
+        self.obs_noise = PyroParam(half.clone(), constraints.positive)  # type: ignore[assignment]
+
+    def _gram(self) -> Tensor:
+        if self.kernel is None:
+            raise RuntimeError("MSGP used before initialize/fit")
+        k = self.kernel(self.inducing, self.inducing)  # (E, P, P)
+        eye = torch.eye(k.shape[-1], dtype=k.dtype)
+        scale = self.process_noise + self.jitter * self.kernel.variance
+        gram: Tensor = k + scale[:, None, None] * eye
+        return gram
+
+    def posterior(self) -> GPPosterior:
+        """The latent GP as a predictor on its pseudo data (differentiable)."""
+        chol = jitter_cholesky(self._gram()).factor
+        eye = torch.eye(chol.shape[-1], dtype=chol.dtype).expand_as(chol)
+        precision = torch.cholesky_solve(eye, chol)
+        beta = (precision @ self.targets.T[..., None]).squeeze(-1)
+        assert self.kernel is not None
+        return GPPosterior(
+            inducing=self.inducing,
+            beta=beta,
+            precision=precision,
+            lengthscale=self.kernel.lengthscale,
+            variance=self.kernel.variance,
+            noise=self.obs_noise,
+        )
+
+    def complexity(self) -> Tensor:
+        """``0.5 log|K|`` summed over outputs (eq. 69)."""
+        chol = jitter_cholesky(self._gram()).factor
+        half_logdet: Tensor = chol.diagonal(dim1=-2, dim2=-1).log().sum()
+        return half_logdet
+
+    def _simulate(self, posterior: GPPosterior, u: Tensor, y_init: Tensor) -> Predictive:
+        return free_simulation(
+            gp_step(posterior),
+            u,
+            y_init,
+            self.history_u,
+            self.history_y,
+            feedback_noise=self.process_noise,
+            output_noise=self.obs_noise,
+            init_var=self.obs_noise,
+        )
+
+    def forward(self, recordings: list[Recording]) -> None:
+        """The generative model: observations of each recording under its predictive marginals."""
+        posterior = self.posterior()
+        for i, (u, y) in enumerate(recordings):
+            pred = self._simulate(posterior, u, y[: self.lag])
+            mean, std = pred.mean[self.lag :], pred.var[self.lag :].sqrt()
+            with pyro.plate(f"time_{i}", mean.shape[0]):
+                likelihood = dist.Normal(mean, std).to_event(1)  # type: ignore[no-untyped-call]
+                pyro.sample(f"y_{i}", likelihood, obs=y[self.lag :])
+        pyro.factor("complexity", -self.complexity())
+
+    def fit(self, recordings: list[Recording], *, callback: Callback | None = None) -> list[float]:
+        """Initialize from GP-NARX, then minimize the trajectory NLL with Adam.
+
+        Returns:
+            The loss (negative log-likelihood plus penalty, per observed sample) per step.
+        """
+        self.initialize(recordings)
+        samples = sum(y.shape[0] - self.lag for _, y in recordings)
+        loss_module = pyro.infer.Trace_ELBO()(self, _EmptyGuide())  # type: ignore[no-untyped-call]
+        optimizer = torch.optim.Adam(loss_module.parameters(), lr=self.lr)
+        losses = []
+        for step in range(self.num_steps):
+            optimizer.zero_grad()
+            loss = loss_module(recordings) / samples
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"MSGP training diverged at step {step}")
+            loss.backward()
+            optimizer.step()
+            losses.append(float(loss.detach()))
+            if callback is not None:
+                callback(step, {"loss": losses[-1]})
+        return losses
+
+    def simulate(self, u: Tensor, y_init: Tensor) -> Predictive:
+        """Free simulation from ``L`` observed outputs ``(L, Dy)`` over inputs ``(T, Du)``."""
+        with torch.no_grad():
+            return self._simulate(self.posterior(), u, y_init)
