@@ -37,13 +37,17 @@ from torch.distributions import constraints
 from sysid.gp import GPPosterior, SquaredExponential, jitter_cholesky
 from sysid.gp.sparse import Callback
 from sysid.narx import GPNARX, Recording, gp_step
-from sysid.simulate import Predictive, free_simulation
+from sysid.simulate import Policy, Predictive, free_simulation
+
+Policies = list[Policy | None] | None
+"""Per recording, the feedback policy that produced its inputs (closed loop, eq. 66), or
+``None`` for open-loop (given) inputs."""
 
 
 class _EmptyGuide(PyroModule):
     """Maximum likelihood: no latent sample sites to approximate."""
 
-    def forward(self, recordings: list[Recording]) -> None:
+    def forward(self, recordings: list[Recording], policies: Policies = None) -> None:
         return None
 
 
@@ -147,7 +151,9 @@ class MSGP(PyroModule):
         half_logdet: Tensor = chol.diagonal(dim1=-2, dim2=-1).log().sum()
         return half_logdet
 
-    def _simulate(self, posterior: GPPosterior, u: Tensor, y_init: Tensor) -> Predictive:
+    def _simulate(
+        self, posterior: GPPosterior, u: Tensor, y_init: Tensor, policy: Policy | None = None
+    ) -> Predictive:
         return free_simulation(
             gp_step(posterior),
             u,
@@ -157,21 +163,40 @@ class MSGP(PyroModule):
             feedback_noise=self.process_noise,
             output_noise=self.obs_noise,
             init_var=self.obs_noise,
+            policy=policy,
         )
 
-    def forward(self, recordings: list[Recording]) -> None:
-        """The generative model: observations of each recording under its predictive marginals."""
+    def forward(self, recordings: list[Recording], policies: Policies = None) -> None:
+        """The generative model: observations of each recording under its predictive marginals.
+
+        Args:
+            recordings: normalized inputs ``(T, Du)`` and outputs ``(T, Dy)`` per experiment.
+            policies: per recording its feedback policy (closed loop: predicted inputs replace
+                all but the first ``L`` given ones), or ``None`` for all open loop.
+        """
         posterior = self.posterior()
         for i, (u, y) in enumerate(recordings):
-            pred = self._simulate(posterior, u, y[: self.lag])
+            policy = policies[i] if policies is not None else None
+            pred = self._simulate(posterior, u, y[: self.lag], policy)
             mean, std = pred.mean[self.lag :], pred.var[self.lag :].sqrt()
             with pyro.plate(f"time_{i}", mean.shape[0]):
                 likelihood = dist.Normal(mean, std).to_event(1)  # type: ignore[no-untyped-call]
                 pyro.sample(f"y_{i}", likelihood, obs=y[self.lag :])
         pyro.factor("complexity", -self.complexity())
 
-    def fit(self, recordings: list[Recording], *, callback: Callback | None = None) -> list[float]:
-        """Initialize from GP-NARX, then minimize the trajectory NLL with Adam.
+    def fit(
+        self,
+        recordings: list[Recording],
+        *,
+        policies: Policies = None,
+        callback: Callback | None = None,
+    ) -> list[float]:
+        """Initialize from GP-NARX, then minimize the trajectory NLL (eq. 70) with Adam.
+
+        Args:
+            recordings: normalized inputs ``(T, Du)`` and outputs ``(T, Dy)`` per experiment.
+            policies: per recording the policy that closed the loop, or ``None`` (open loop).
+            callback: called as ``callback(step, {"loss": ...})``.
 
         Returns:
             The loss (negative log-likelihood plus penalty, per observed sample) per step.
@@ -183,7 +208,7 @@ class MSGP(PyroModule):
         losses = []
         for step in range(self.num_steps):
             optimizer.zero_grad()
-            loss = loss_module(recordings) / samples
+            loss = loss_module(recordings, policies) / samples
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"MSGP training diverged at step {step}")
             loss.backward()
@@ -193,7 +218,10 @@ class MSGP(PyroModule):
                 callback(step, {"loss": losses[-1]})
         return losses
 
-    def simulate(self, u: Tensor, y_init: Tensor) -> Predictive:
-        """Free simulation from ``L`` observed outputs ``(L, Dy)`` over inputs ``(T, Du)``."""
+    def simulate(self, u: Tensor, y_init: Tensor, *, policy: Policy | None = None) -> Predictive:
+        """Free simulation from ``L`` observed outputs ``(L, Dy)`` over inputs ``(T, Du)``.
+
+        Closed loop with ``policy``, only the first ``L`` inputs are used.
+        """
         with torch.no_grad():
-            return self._simulate(self.posterior(), u, y_init)
+            return self._simulate(self.posterior(), u, y_init, policy)

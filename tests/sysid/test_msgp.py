@@ -1,0 +1,93 @@
+"""MSGP: the Pyro program's structure, determinism and learning on a tiny problem."""
+
+from __future__ import annotations
+
+import pyro
+import pyro.poutine as poutine
+import torch
+
+from sysid.msgp import MSGP
+from tests.sysid.test_narx import linear_system
+
+
+def small_model(seed: int = 0, steps: int = 5) -> MSGP:
+    return MSGP(1, 1, num_inducing=15, num_steps=steps, lr=0.01, init_steps=20, seed=seed)
+
+
+def test_program_observes_every_trajectory_under_its_marginals() -> None:
+    data = [linear_system(40, 0, noise=0.05), linear_system(30, 1, noise=0.05)]
+    model = small_model()
+    model.initialize(data)
+    trace = poutine.trace(model).get_trace(data)
+    sites = {name: site for name, site in trace.nodes.items() if site["type"] == "sample"}
+    assert sites["y_0"]["is_observed"] and sites["y_0"]["value"].shape == (39, 1)
+    assert sites["y_1"]["fn"].batch_shape == (29,)
+    assert "complexity" in sites  # pyro.factor is a sample site with an observed unit value
+    names = {n for n, _ in model.named_parameters()}
+    assert {
+        "inducing_unconstrained",
+        "targets_unconstrained",
+        "process_noise_unconstrained",
+        "obs_noise_unconstrained",
+        "kernel.lengthscale_unconstrained",
+    } <= names
+    # the log-likelihood equals the sum of the marginals' log densities
+    post = model.posterior()
+    u, y = data[0]
+    pred = model._simulate(post, u, y[:1])
+    manual = torch.distributions.Normal(pred.mean[1:], pred.var[1:].sqrt()).log_prob(y[1:]).sum()
+    torch.testing.assert_close(trace.nodes["y_0"]["fn"].log_prob(y[1:]).sum(), manual)
+
+
+def test_same_seed_same_numbers() -> None:
+    data = [linear_system(60, 2, noise=0.05)]
+    runs = []
+    for _ in range(2):
+        pyro.set_rng_seed(4)
+        model = small_model(seed=4)
+        losses = model.fit(data)
+        runs.append((losses, model.simulate(*_head(data[0])).mean))
+    assert runs[0][0] == runs[1][0]
+    torch.testing.assert_close(runs[0][1], runs[1][1], rtol=0, atol=0)
+
+
+def _head(recording: tuple[torch.Tensor, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    u, y = recording
+    return u, y[:1]
+
+
+def test_training_lowers_the_trajectory_loss_and_improves_free_simulation() -> None:
+    pyro.set_rng_seed(5)
+    train = [linear_system(150, 3, noise=0.1)]
+    model = small_model(seed=5, steps=40)
+    losses = model.fit(train)
+    assert losses[-1] < losses[0]
+    u, y = linear_system(100, 4)
+    pred = model.simulate(u, y[:1])
+    assert (pred.mean[1:] - y[1:]).pow(2).mean().sqrt() < 0.15
+
+
+def test_closed_loop_trajectories_enter_the_likelihood_through_the_policy() -> None:
+    from sysid.simulate import LinearPolicy
+
+    policy = LinearPolicy(
+        torch.tensor([[-0.5]], dtype=torch.float64), torch.zeros(1, dtype=torch.float64)
+    )
+    g = torch.Generator().manual_seed(6)
+    y = torch.zeros(60, 1, dtype=torch.float64)
+    u = torch.zeros(60, 1, dtype=torch.float64)
+    y[0] = 1.0
+    for t in range(1, 60):  # the plant under the policy, with measurement noise
+        y[t] = (
+            0.9 * y[t - 1]
+            + 0.5 * u[t - 1]
+            + 0.02 * torch.randn(1, generator=g, dtype=torch.float64)
+        )
+        u[t] = -0.5 * y[t]
+    model = small_model(seed=6, steps=3)
+    losses = model.fit([(u, y)], policies=[policy])
+    assert len(losses) == 3 and all(torch.isfinite(torch.tensor(losses)))
+    trace = poutine.trace(model).get_trace([(u, y)], [policy])
+    open_loop = poutine.trace(model).get_trace([(u, y)], None)
+    # closed loop the simulated inputs come from the predicted outputs, not the recorded ones
+    assert trace.log_prob_sum() != open_loop.log_prob_sum()
