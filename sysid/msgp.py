@@ -114,7 +114,9 @@ class MSGP(PyroModule):
         self.kernel.variance = post.variance.clone()
         with torch.no_grad():
             mean_at_inducing, _ = post.predict(post.inducing)
-        self.inducing = PyroParam(post.inducing.clone())  # type: ignore[assignment]
+        # fixed at the GP-NARX's: appendix B.1.1 (v) optimizes hyperparameters and targets
+        # only; moving the P x D inputs as well overfits the training trajectories
+        self.register_buffer("inducing", post.inducing.clone())
         self.targets = PyroParam(mean_at_inducing.clone())  # type: ignore[assignment]
         half = (post.noise / 2).clone()
         self.process_noise = PyroParam(half, constraints.positive)  # type: ignore[assignment]

@@ -24,8 +24,8 @@ def test_program_observes_every_trajectory_under_its_marginals() -> None:
     assert sites["y_1"]["fn"].batch_shape == (29,)
     assert "complexity" in sites  # pyro.factor is a sample site with an observed unit value
     names = {n for n, _ in model.named_parameters()}
+    assert "inducing" in dict(model.named_buffers())  # fixed, as in appendix B.1.1 (v)
     assert {
-        "inducing_unconstrained",
         "targets_unconstrained",
         "process_noise_unconstrained",
         "obs_noise_unconstrained",
