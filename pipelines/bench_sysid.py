@@ -6,12 +6,14 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyro
+import torch
 
 from pipelines.figures import prediction_figure, write_html
 from sysid.data import Dataset
@@ -37,7 +39,21 @@ class BenchmarkRow:
 
 
 def run_one(dataset: Dataset, model_name: str, seed: int, figure_dir: Path | None) -> BenchmarkRow:
-    """Train one model on the training split and evaluate it on the test split."""
+    """Train one model on the training split and evaluate it on the test split.
+
+    Runs on one torch thread: the sums of a multi-threaded kernel change with the thread
+    count, and L-BFGS amplifies the last bits, so one thread keeps results identical
+    whether the grid runs sequentially or in parallel.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _run_one(dataset, model_name, seed, figure_dir)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run_one(dataset: Dataset, model_name: str, seed: int, figure_dir: Path | None) -> BenchmarkRow:
     pyro.set_rng_seed(seed)  # seeds torch, numpy and random
     model = make_model(
         model_name, dataset.protocol.history_u, dataset.protocol.history_y, seed=seed
@@ -114,20 +130,36 @@ def run_benchmark(
     seeds: list[int],
     out_json: Path,
     *,
+    workers: int = 1,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Run the grid and write ``out_json``, ``<stem>.md`` and ``<stem>-figures/*.html`` beside it.
 
-    Figures show the first seed of each (dataset, model).
+    Figures show the first seed of each (dataset, model). With ``workers > 1`` the runs go to
+    a process pool, one torch thread each; every run seeds itself, so results do not depend
+    on the number of workers.
     """
-    rows = []
     figure_dir = out_json.parent / f"{out_json.stem}-figures"
-    for dataset in datasets:
-        for model in models:
-            for seed in seeds:
+    jobs = [
+        (dataset, model, seed, figure_dir if seed == seeds[0] else None)
+        for dataset in datasets
+        for model in models
+        for seed in seeds
+    ]
+    rows: list[BenchmarkRow] = []
+    if workers <= 1:
+        for job in jobs:
+            if progress is not None:
+                progress(f"{job[0].name} / {job[1]} / seed {job[2]} ({len(rows) + 1}/{len(jobs)})")
+            rows.append(run_one(*job))
+    else:
+        with ProcessPoolExecutor(workers) as pool:
+            futures = [pool.submit(run_one, *job) for job in jobs]
+            for done, future in enumerate(as_completed(futures), start=1):
                 if progress is not None:
-                    progress(f"{dataset.name} / {model} / seed {seed}")
-                rows.append(run_one(dataset, model, seed, figure_dir if seed == seeds[0] else None))
+                    progress(f"{done}/{len(jobs)} runs done")
+                future.result()
+            rows = [f.result() for f in futures]
     summary = summarize(rows)
     result = {
         "rows": [asdict(r) for r in rows],

@@ -208,11 +208,14 @@ def bench_sysid(
     datasets: Annotated[
         str, typer.Option(help="Comma-separated names, or a group: real, synthetic, all.")
     ] = "real",
-    models: Annotated[str, typer.Option(help="Comma-separated: arx, gp-narx.")] = "arx,gp-narx",
+    models: Annotated[
+        str, typer.Option(help="Comma-separated: arx, gp-narx, msgp.")
+    ] = "arx,gp-narx,msgp",
     seeds: Annotated[str, typer.Option(help="A count N (seeds 1..N) or a list '1,2,3'.")] = "5",
     json_path: Annotated[Path, typer.Option("--json", help="Output JSON file.")] = Path(
         "bench/sysid.json"
     ),
+    workers: Annotated[int, typer.Option(help="Parallel processes (one torch thread each).")] = 1,
     store: StoreOption = DEFAULT_STORE,
 ) -> None:
     """Train and free-simulate models over datasets and seeds; write JSON, markdown and HTML."""
@@ -240,6 +243,7 @@ def bench_sysid(
             model_names,
             seed_list,
             json_path,
+            workers=workers,
             progress=lambda text: status.update(f"benchmark: {text}"),
         )
     console.print(markdown_table(result["summary"]), soft_wrap=True, markup=False)

@@ -40,5 +40,5 @@ def make_model(name: str, history_u: int, history_y: int, *, seed: int) -> Sysid
     if name == "gp-narx":
         return GPNARX(history_u, history_y, num_inducing=100, num_steps=300, seed=seed)
     if name == "msgp":
-        return MSGP(history_u, history_y, num_inducing=100, num_steps=150, lr=0.01, seed=seed)
+        return MSGP(history_u, history_y, num_inducing=100, num_steps=50, lr=0.01, seed=seed)
     raise ValueError(f"unknown model '{name}' (known: {', '.join(MODEL_NAMES)})")
