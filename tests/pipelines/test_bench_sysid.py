@@ -56,3 +56,39 @@ def test_seed_shorthands() -> None:
     assert parse_seeds("404,931") == [404, 931]
     with pytest.raises(typer.BadParameter):
         parse_seeds("many")
+
+
+def test_parallel_workers_give_the_sequential_numbers(tmp_path: Path) -> None:
+    dataset = build_dataset("synthetic2", load_catalog(CATALOG)["synthetic2"], RAW)
+    one = run_benchmark([dataset], ["gp-narx"], [1, 2], tmp_path / "one.json")
+    two = run_benchmark([dataset], ["gp-narx"], [1, 2], tmp_path / "two.json", workers=2)
+    assert [r["rmse"] for r in one["rows"]] == [r["rmse"] for r in two["rows"]]
+
+
+def test_cli_runs_the_benchmark(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from pipelines.cli import app
+
+    out = tmp_path / "b.json"
+    result = CliRunner().invoke(
+        app,
+        [
+            "bench",
+            "sysid",
+            "--datasets",
+            "furnace",
+            "--models",
+            "arx",
+            "--seeds",
+            "1",
+            "--json",
+            str(out),
+            "--store",
+            str(tmp_path / "store"),
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    assert json.loads(out.read_text())["rows"][0]["dataset"] == "furnace"
+    bad = CliRunner().invoke(app, ["bench", "sysid", "--models", "nope", "--json", str(out)])
+    assert bad.exit_code == 2 and "unknown models" in bad.output
