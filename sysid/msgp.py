@@ -107,7 +107,8 @@ class MSGP(PyroModule):
         )
         narx.fit(recordings)
         post = narx.posterior
-        assert post is not None  # fit sets it
+        if post is None:
+            raise RuntimeError("GP-NARX initialization produced no posterior")
         dim, out = post.lengthscale.shape[1], post.lengthscale.shape[0]
         self.kernel = SquaredExponential(dim, out)
         self.kernel.lengthscale = post.lengthscale.clone()
@@ -131,13 +132,22 @@ class MSGP(PyroModule):
         gram: Tensor = k + scale[:, None, None] * eye
         return gram
 
-    def posterior(self) -> GPPosterior:
-        """The latent GP as a predictor on its pseudo data (differentiable)."""
-        chol = jitter_cholesky(self._gram()).factor
+    def factor(self) -> Tensor:
+        """Cholesky factor of ``K``, shape ``(E, P, P)``."""
+        return jitter_cholesky(self._gram()).factor
+
+    def posterior(self, chol: Tensor | None = None) -> GPPosterior:
+        """The latent GP as a predictor on its pseudo data (differentiable).
+
+        Args:
+            chol: :meth:`factor`, when the caller has it already.
+        """
+        chol = self.factor() if chol is None else chol
         eye = torch.eye(chol.shape[-1], dtype=chol.dtype).expand_as(chol)
         precision = torch.cholesky_solve(eye, chol)
         beta = (precision @ self.targets.T[..., None]).squeeze(-1)
-        assert self.kernel is not None
+        if self.kernel is None:
+            raise RuntimeError("MSGP used before initialize/fit")
         return GPPosterior(
             inducing=self.inducing,
             beta=beta,
@@ -147,9 +157,9 @@ class MSGP(PyroModule):
             noise=self.obs_noise,
         )
 
-    def complexity(self) -> Tensor:
-        """``0.5 log|K|`` summed over outputs (eq. 69)."""
-        chol = jitter_cholesky(self._gram()).factor
+    def complexity(self, chol: Tensor | None = None) -> Tensor:
+        """``0.5 log|K|`` summed over outputs (eq. 69), from :meth:`factor` if given."""
+        chol = self.factor() if chol is None else chol
         half_logdet: Tensor = chol.diagonal(dim1=-2, dim2=-1).log().sum()
         return half_logdet
 
@@ -176,7 +186,8 @@ class MSGP(PyroModule):
             policies: per recording its feedback policy (closed loop: predicted inputs replace
                 all but the first ``L`` given ones), or ``None`` for all open loop.
         """
-        posterior = self.posterior()
+        chol = self.factor()
+        posterior = self.posterior(chol)
         for i, (u, y) in enumerate(recordings):
             policy = policies[i] if policies is not None else None
             pred = self._simulate(posterior, u, y[: self.lag], policy)
@@ -184,7 +195,7 @@ class MSGP(PyroModule):
             with pyro.plate(f"time_{i}", mean.shape[0]):
                 likelihood = dist.Normal(mean, std).to_event(1)  # type: ignore[no-untyped-call]
                 pyro.sample(f"y_{i}", likelihood, obs=y[self.lag :])
-        pyro.factor("complexity", -self.complexity())
+        pyro.factor("complexity", -self.complexity(chol))
 
     def fit(
         self,
