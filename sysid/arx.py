@@ -13,8 +13,8 @@ import torch
 from torch import Tensor
 
 from sysid.gp.sparse import Callback
-from sysid.narx import Recording, stack_regressors
-from sysid.simulate import Predictive, free_simulation
+from sysid.narx import stack_regressors
+from sysid.simulate import Predictive, Recording, free_simulation
 
 
 class ARX:

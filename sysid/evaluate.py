@@ -22,9 +22,7 @@ from numpy.typing import NDArray
 from torch import Tensor
 
 from sysid.data import Dataset, Experiment, Normalization
-from sysid.simulate import Predictive
-
-Recording = tuple[Tensor, Tensor]
+from sysid.simulate import Predictive, Recording
 
 
 class Simulator(Protocol):

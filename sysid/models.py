@@ -4,26 +4,20 @@ from __future__ import annotations
 
 from typing import Protocol
 
-from torch import Tensor
-
 from sysid.arx import ARX
+from sysid.evaluate import Simulator
 from sysid.gp.sparse import Callback
 from sysid.msgp import MSGP
-from sysid.narx import GPNARX, Recording
-from sysid.simulate import Predictive
+from sysid.narx import GPNARX
+from sysid.simulate import Recording
 
 
-class SysidModel(Protocol):
+class SysidModel(Simulator, Protocol):
     """A model trained on normalized recordings and simulated freely."""
-
-    @property
-    def lag(self) -> int: ...
 
     def fit(
         self, recordings: list[Recording], *, callback: Callback | None = None
     ) -> list[float]: ...
-
-    def simulate(self, u: Tensor, y_init: Tensor) -> Predictive: ...
 
 
 MODEL_NAMES = ("arx", "gp-narx", "msgp")

@@ -36,8 +36,8 @@ from torch.distributions import constraints
 
 from sysid.gp import GPPosterior, SquaredExponential, jitter_cholesky
 from sysid.gp.sparse import Callback
-from sysid.narx import GPNARX, Recording, gp_step
-from sysid.simulate import Policy, Predictive, free_simulation
+from sysid.narx import GPNARX, gp_step
+from sysid.simulate import Policy, Predictive, Recording, free_simulation
 
 Policies = list[Policy | None] | None
 """Per recording, the feedback policy that produced its inputs (closed loop, eq. 66), or

@@ -19,10 +19,7 @@ from torch import Tensor
 
 from sysid.gp import GPPosterior, SparseGP, moment_match
 from sysid.gp.sparse import Callback
-from sysid.simulate import Predictive, free_simulation, regressors
-
-Recording = tuple[Tensor, Tensor]
-"""Inputs ``(T, Du)`` and outputs ``(T, Dy)`` of one experiment (normalized)."""
+from sysid.simulate import Predictive, Recording, free_simulation, regressors
 
 
 def stack_regressors(

@@ -19,6 +19,10 @@ from torch import Tensor
 Step = Callable[[Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]
 
 
+Recording = tuple[Tensor, Tensor]
+"""Inputs ``(T, Du)`` and outputs ``(T, Dy)`` of one experiment (normalized)."""
+
+
 @dataclass(frozen=True)
 class Predictive:
     """A Gaussian prediction per time step (marginals)."""
