@@ -65,17 +65,21 @@ def normalized(experiment: Experiment, norm: Normalization) -> Recording:
     return torch.as_tensor(u, dtype=torch.float64), torch.as_tensor(y, dtype=torch.float64)
 
 
+def _require_history(dataset: Dataset, experiment: Experiment, lag: int) -> None:
+    if experiment.num_samples <= lag:
+        raise ValueError(
+            f"dataset '{dataset.name}': {experiment.split} experiment '{experiment.name}' has "
+            f"{experiment.num_samples} samples, too few for the history {lag}"
+        )
+
+
 def training_recordings(dataset: Dataset) -> list[Recording]:
     """The dataset's training experiments, normalized, checked for length."""
     norm = dataset.normalization
     lag = max(dataset.protocol.history_u, dataset.protocol.history_y)
     recordings = []
     for e in dataset.split("train"):
-        if e.num_samples <= lag:
-            raise ValueError(
-                f"dataset '{dataset.name}': experiment '{e.name}' has {e.num_samples} samples, "
-                f"too few for the history {lag}"
-            )
+        _require_history(dataset, e, lag)
         recordings.append(normalized(e, norm))
     return recordings
 
@@ -85,12 +89,7 @@ def predict_test(model: Simulator, dataset: Dataset) -> list[ExperimentPredictio
     norm = dataset.normalization
     predictions = []
     for e in dataset.split("test"):
-        if e.num_samples <= model.lag:
-            raise ValueError(
-                f"dataset '{dataset.name}': test experiment '{e.name}' has "
-                f"{e.num_samples} samples, "
-                f"too few for the history {model.lag}"
-            )
+        _require_history(dataset, e, model.lag)
         u, y = normalized(e, norm)
         with torch.no_grad():
             pred = model.simulate(u, y[: model.lag])

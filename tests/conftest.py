@@ -17,6 +17,13 @@ CATALOG = REPO / "datasets" / "catalog.yaml"
 SHARED = Path(os.environ.get("DEFT_SHARED", REPO.parent / "shared"))
 
 
+def snapshot(root: Path) -> dict[str, bytes]:
+    """Every file below ``root`` (relative path -> bytes), to compare a store before and after."""
+    return {
+        str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
+    }
+
+
 def make_experiment(
     name: str = "train", split: str = "train", samples: int = 20, dt: float = 0.1, seed: int = 0
 ) -> Experiment:

@@ -90,20 +90,22 @@ def load_provenance(raw_root: Path) -> dict[str, str]:
     return {str(k): str(v["sha256"]) for k, v in records.get("files", {}).items()}
 
 
-def _resolve(raw_root: Path, relative: str, expected: dict[str, str]) -> tuple[Path, str]:
-    """Absolute path and provenance name of a file; checks vendored files' sha256."""
+def _resolve(
+    raw_root: Path, relative: str, expected: dict[str, str]
+) -> tuple[Path, str, str | None]:
+    """Absolute path, provenance name and, for a vendored file, its checked sha256."""
     path = Path(relative)
     if not path.is_absolute():
         path = raw_root / relative
-    if relative in expected and path.is_file():
-        actual = sha256_file(path)
-        if actual != expected[relative]:
-            raise DataError(
-                path,
-                f"sha256 {actual} differs from provenance.yaml ({expected[relative]}): "
-                "corrupt copy?",
-            )
-    return path, relative
+    if relative not in expected or not path.is_file():
+        return path, relative, None
+    actual = sha256_file(path)
+    if actual != expected[relative]:
+        raise DataError(
+            path,
+            f"sha256 {actual} differs from provenance.yaml ({expected[relative]}): corrupt copy?",
+        )
+    return path, relative, actual
 
 
 def _protocol(entry: dict[str, Any], default_u: int, default_y: int, source: str) -> Protocol:
@@ -171,7 +173,7 @@ def _segments(split: Any, rows: int, source: str) -> list[tuple[str, Split, int,
 def _file_dataset(
     name: str, entry: dict[str, Any], raw_root: Path, expected: dict[str, str]
 ) -> Dataset:
-    path, source = _resolve(raw_root, str(entry["file"]), expected)
+    path, source, checked = _resolve(raw_root, str(entry["file"]), expected)
     channels = _channels(entry, str(path))
     if "dt" not in entry:
         raise DataError(path, f"entry '{name}' needs the sampling period 'dt' in seconds")
@@ -187,7 +189,7 @@ def _file_dataset(
             raise DataError(path, "split 'by_column' needs a 'test_column' for every channel")
         recordings.append(("test", [spec["test_column"] for _, spec in channels]))
     time_ref = entry.get("time")
-    sha256 = sha256_file(path) if path.is_file() else ""
+    sha256 = checked or (sha256_file(path) if path.is_file() else "")
     experiments = []
     for split_name, refs in recordings:
         columns = read_columns(path, [*refs, time_ref] if time_ref is not None else refs)
@@ -285,7 +287,7 @@ def build_dataset(name: str, entry: dict[str, Any], raw_root: str | Path) -> Dat
     if "bag" in entry:
         if "mapping" not in entry:
             raise DataError(f"catalog entry '{name}'", "a bag entry needs a 'mapping' file")
-        bag, source = _resolve(raw_root, str(entry["bag"]), expected)
-        mapping, _ = _resolve(raw_root, str(entry["mapping"]), expected)
+        bag, source, _ = _resolve(raw_root, str(entry["bag"]), expected)
+        mapping, _, _ = _resolve(raw_root, str(entry["mapping"]), expected)
         return read_bag(bag, mapping, name, source=source)
     return _file_dataset(name, entry, raw_root, expected)

@@ -14,17 +14,11 @@ import yaml
 from typer.testing import CliRunner
 
 from pipelines.cli import app
-from tests.conftest import RAW, REPO
+from tests.conftest import RAW, REPO, snapshot
 from tests.sysid.data.test_bags import FLOAT, POINT, signals, write_bag, write_mapping
 
 runner = CliRunner()
 DEFT = Path(sys.executable).parent / "deft"
-
-
-def snapshot(root: Path) -> dict[str, bytes]:
-    return {
-        str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
-    }
 
 
 @pytest.fixture

@@ -10,14 +10,8 @@ import pytest
 
 from pipelines.ingest import IngestFailed, ingest
 from sysid.data import load_catalog, store
-from tests.conftest import CATALOG, RAW
+from tests.conftest import CATALOG, RAW, snapshot
 from tests.sysid.data.test_catalog import EXPECTED
-
-
-def snapshot(root: Path) -> dict[str, bytes]:
-    return {
-        str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
-    }
 
 
 def test_whole_catalog_ingests_then_reruns_unchanged(tmp_path: Path) -> None:

@@ -16,12 +16,7 @@ import pytest
 
 from sysid.data import Dataset, read_dataset, write_dataset
 from sysid.data.store import METADATA_KEY, list_datasets, read_description
-
-
-def files(store: Path) -> dict[str, bytes]:
-    return {
-        str(p.relative_to(store)): p.read_bytes() for p in sorted(store.rglob("*")) if p.is_file()
-    }
+from tests.conftest import snapshot
 
 
 def test_round_trip_preserves_values_channels_and_metadata(
@@ -58,11 +53,11 @@ def test_rewrite_of_equal_data_leaves_bytes_and_times_alone(
     tmp_path: Path, small_dataset: Dataset
 ) -> None:
     first = write_dataset(small_dataset, tmp_path)
-    before = files(tmp_path)
+    before = snapshot(tmp_path)
     mtimes = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*.parquet")}
     second = write_dataset(small_dataset, tmp_path)
     assert second.status == "unchanged" and second.sha256 == first.sha256
-    assert files(tmp_path) == before
+    assert snapshot(tmp_path) == before
     assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*.parquet")} == mtimes
 
 
@@ -70,7 +65,7 @@ def test_interrupted_write_leaves_the_old_dataset(
     tmp_path: Path, small_dataset: Dataset, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     write_dataset(small_dataset, tmp_path)
-    before = files(tmp_path)
+    before = snapshot(tmp_path)
     changed = Dataset("small", small_dataset.experiments[:1], small_dataset.protocol)
 
     def crash(*args: object) -> None:
@@ -80,19 +75,19 @@ def test_interrupted_write_leaves_the_old_dataset(
     with pytest.raises(OSError, match="disk full"):
         write_dataset(changed, tmp_path)
     monkeypatch.undo()
-    assert files(tmp_path) == before  # temporary folder removed, old files untouched
+    assert snapshot(tmp_path) == before  # temporary folder removed, old files untouched
 
 
 def test_swap_interrupted_between_renames_is_recovered(
     tmp_path: Path, small_dataset: Dataset
 ) -> None:
     write_dataset(small_dataset, tmp_path)
-    before = files(tmp_path / "dataset=small")
+    before = snapshot(tmp_path / "dataset=small")
     os.rename(
         tmp_path / "dataset=small", tmp_path / ".old-small-abc"
     )  # as a crash mid-swap leaves it
     assert write_dataset(small_dataset, tmp_path).status == "unchanged"
-    assert files(tmp_path / "dataset=small") == before
+    assert snapshot(tmp_path / "dataset=small") == before
     assert not list(tmp_path.glob(".old-*"))
 
 
