@@ -17,7 +17,7 @@ import torch
 
 from pipelines.figures import prediction_figure, write_html
 from sysid.data import Dataset
-from sysid.evaluate import metrics, predict_test, training_recordings
+from sysid.evaluate import check_test_history, metrics, predict_test, training_recordings
 from sysid.models import make_model
 
 
@@ -36,6 +36,9 @@ class BenchmarkRow:
     """Share of test samples inside the 95 % predictive interval."""
     train_seconds: float
     predict_seconds: float
+    iterations: int
+    """Optimizer iterations of the training (0 for closed-form fits)."""
+    seconds_per_1000_iterations: float | None
 
 
 def run_one(dataset: Dataset, model_name: str, seed: int, figure_dir: Path | None) -> BenchmarkRow:
@@ -59,8 +62,9 @@ def _run_one(dataset: Dataset, model_name: str, seed: int, figure_dir: Path | No
         model_name, dataset.protocol.history_u, dataset.protocol.history_y, seed=seed
     )
     recordings = training_recordings(dataset)
+    check_test_history(dataset, model.lag)
     start = time.perf_counter()
-    model.fit(recordings)
+    iterations = len(model.fit(recordings))
     train_seconds = time.perf_counter() - start
     start = time.perf_counter()
     predictions = predict_test(model, dataset)
@@ -82,6 +86,8 @@ def _run_one(dataset: Dataset, model_name: str, seed: int, figure_dir: Path | No
         score.coverage95,
         train_seconds,
         predict_seconds,
+        iterations,
+        1000 * train_seconds / iterations if iterations else None,
     )
 
 

@@ -73,6 +73,16 @@ def _require_history(dataset: Dataset, experiment: Experiment, lag: int) -> None
         )
 
 
+def check_test_history(dataset: Dataset, lag: int) -> None:
+    """Fail before training when a test experiment is too short for the model's ``lag``.
+
+    Raises:
+        ValueError: naming the dataset and the experiment.
+    """
+    for e in dataset.split("test"):
+        _require_history(dataset, e, lag)
+
+
 def training_recordings(dataset: Dataset) -> list[Recording]:
     """The dataset's training experiments, normalized, checked for length."""
     norm = dataset.normalization

@@ -9,6 +9,7 @@ from sysid.evaluate import Simulator
 from sysid.gp.sparse import Callback
 from sysid.msgp import MSGP
 from sysid.narx import GPNARX
+from sysid.prssm import PRSSM
 from sysid.simulate import Recording
 
 
@@ -20,7 +21,7 @@ class SysidModel(Simulator, Protocol):
     ) -> list[float]: ...
 
 
-MODEL_NAMES = ("arx", "gp-narx", "msgp")
+MODEL_NAMES = ("arx", "gp-narx", "msgp", "prssm")
 
 
 def make_model(name: str, history_u: int, history_y: int, *, seed: int) -> SysidModel:
@@ -35,4 +36,8 @@ def make_model(name: str, history_u: int, history_y: int, *, seed: int) -> Sysid
         return GPNARX(history_u, history_y, num_inducing=100, num_steps=300, seed=seed)
     if name == "msgp":
         return MSGP(history_u, history_y, num_inducing=100, num_steps=50, lr=0.01, seed=seed)
+    if name == "prssm":
+        # Tables 5 and 6; Dx and T_sub (the problem-specific two) follow from the data
+        window = max(history_u, history_y)
+        return PRSSM(window, latent_dim=None, subtrajectory_length=None, seed=seed)
     raise ValueError(f"unknown model '{name}' (known: {', '.join(MODEL_NAMES)})")

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from pyro.nn import PyroModule, PyroParam
 from torch import Tensor
 from torch.distributions import constraints
+
+CrossCovariance = Callable[[Tensor], tuple[Tensor, Tensor]]
+"""``x (N, D) -> (k(x, inducing) (E, N, P), k(x, x) (E, N))``."""
 
 
 class SquaredExponential(PyroModule):
@@ -65,6 +70,49 @@ class SquaredExponential(PyroModule):
         """Prior variances at ``x`` of shape ``(..., N, D)``; returns ``(..., E, N)``."""
         return self.variance[:, None].expand(*x.shape[:-2], self.output_dim, x.shape[-2])
 
+    def paired(self, x1: Tensor, x2: Tensor) -> Tensor:
+        """Covariance of each output between its own point sets.
+
+        Args:
+            x1: shape ``(..., E, N, D)``.
+            x2: shape ``(..., E, M, D)``.
+
+        Returns:
+            Shape ``(..., E, N, M)``.
+        """
+        a = x1 / self.lengthscale[:, None, :]
+        b = x2 / self.lengthscale[:, None, :]
+        sq = (a * a).sum(-1)[..., :, None] + (b * b).sum(-1)[..., None, :]
+        sq = sq - 2 * a @ b.transpose(-1, -2)
+        return self.variance[:, None, None] * torch.exp(-0.5 * sq.clamp_min(0.0))
+
+    def paired_diag(self, x: Tensor) -> Tensor:
+        """Prior variances at ``x`` of shape ``(..., E, N, D)``; returns ``(..., E, N)``."""
+        return self.variance[:, None].expand(x.shape[:-1])
+
+    def cross_to(self, inducing: Tensor) -> CrossCovariance:
+        """``x -> (k_e(x, inducing_e), k_e(x, x))`` for many calls with the same inducing inputs.
+
+        Args:
+            inducing: per output its own points, shape ``(E, P, D)``.
+
+        Returns:
+            A function of ``x`` with shape ``(N, D)`` giving ``(E, N, P)`` and ``(E, N)``.
+        """
+        inv_l = self.lengthscale.reciprocal()[:, None, :]  # (E, 1, D)
+        b = inducing * inv_l
+        b_t = b.transpose(-1, -2)
+        # log k = log s^2 - |a|^2/2 - |b|^2/2 + a.b, with the x-free part computed once
+        offset = self.variance.log()[:, None, None] - 0.5 * (b * b).sum(-1)[:, None, :]
+        variance = self.variance[:, None]
+
+        def cross(x: Tensor) -> tuple[Tensor, Tensor]:
+            a = x * inv_l  # (E, N, D)
+            log_k = torch.baddbmm(offset - 0.5 * (a * a).sum(-1, keepdim=True), a, b_t)
+            return log_k.clamp_max(variance.log()[..., None]).exp(), variance.expand(-1, x.shape[0])
+
+        return cross
+
 
 def se_covariance(x1: Tensor, x2: Tensor, lengthscale: Tensor, variance: Tensor) -> Tensor:
     """SE-ARD covariance for given hyperparameters.
@@ -82,3 +130,48 @@ def se_covariance(x1: Tensor, x2: Tensor, lengthscale: Tensor, variance: Tensor)
     b = x2.unsqueeze(-3) / lengthscale[:, None, :]
     sq = (a * a).sum(-1)[..., :, None] + (b * b).sum(-1)[..., None, :] - 2 * a @ b.transpose(-1, -2)
     return variance[:, None, None] * torch.exp(-0.5 * sq.clamp_min(0.0))
+
+
+class Linear(PyroModule):
+    r"""Linear kernel with one weight per input dimension and output.
+
+    .. math::
+        k_e(x, x') = \sum_i w_{e,i}\, x_i x'_i
+
+    A GP with this kernel is Bayesian linear regression; with it a GP state-space model is a
+    linear-Gaussian one, which is how the PR-SSM sampler is checked against a Kalman filter.
+
+    Args:
+        input_dim: ``D``.
+        output_dim: ``E``.
+        weight: initial weight ``w`` (all dimensions and outputs).
+    """
+
+    weight: Tensor
+    """Weights, shape ``(E, D)`` (a positive ``PyroParam``)."""
+
+    def __init__(self, input_dim: int, output_dim: int = 1, *, weight: float = 1.0) -> None:
+        super().__init__()
+        self.input_dim, self.output_dim = input_dim, output_dim
+        self.weight = PyroParam(  # type: ignore[assignment]
+            torch.full((output_dim, input_dim), weight, dtype=torch.float64), constraints.positive
+        )
+
+    def paired(self, x1: Tensor, x2: Tensor) -> Tensor:
+        """As :meth:`SquaredExponential.paired`: ``(..., E, N, D), (..., E, M, D)`` to
+        ``(..., E, N, M)``."""
+        return (x1 * self.weight[:, None, :]) @ x2.transpose(-1, -2)
+
+    def paired_diag(self, x: Tensor) -> Tensor:
+        """Prior variances at ``x`` of shape ``(..., E, N, D)``; returns ``(..., E, N)``."""
+        return (x * x * self.weight[:, None, :]).sum(-1)
+
+    def cross_to(self, inducing: Tensor) -> CrossCovariance:
+        """As :meth:`SquaredExponential.cross_to`."""
+        w = self.weight[:, None, :]
+        scaled_t = (inducing * w).transpose(-1, -2)  # (E, D, P)
+
+        def cross(x: Tensor) -> tuple[Tensor, Tensor]:
+            return x @ scaled_t, (x * x * w).sum(-1)
+
+        return cross

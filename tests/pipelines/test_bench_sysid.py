@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
 import typer
 
-from pipelines.bench_sysid import markdown_table, run_benchmark
+from pipelines.bench_sysid import markdown_table, run_benchmark, run_one
 from pipelines.cli import parse_seeds
-from sysid.data import build_dataset, load_catalog
+from sysid.data import Dataset, Protocol, build_dataset, load_catalog
+from sysid.models import SysidModel
+from sysid.prssm import PRSSM
 from tests.conftest import CATALOG, RAW
 
 
@@ -31,6 +34,8 @@ def test_benchmark_outputs(tmp_path: Path) -> None:
             "coverage95",
             "train_seconds",
             "predict_seconds",
+            "iterations",
+            "seconds_per_1000_iterations",
         }
         assert row["rmse"] > 0 and 0 <= row["coverage95"] <= 1
     gp = [r for r in saved["rows"] if r["model"] == "gp-narx"]
@@ -41,6 +46,36 @@ def test_benchmark_outputs(tmp_path: Path) -> None:
     assert table.splitlines()[0] == "| dataset | arx | gp-narx |" and "**" in table
     assert (tmp_path / "bench-figures" / "synthetic3-gp-narx.html").stat().st_size > 1000
     assert (tmp_path / "bench-figures" / "plotly.min.js").exists()
+
+
+def test_prssm_rows_report_iteration_speed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import pipelines.bench_sysid as bench
+    from sysid.models import make_model
+
+    def short(name: str, history_u: int, history_y: int, *, seed: int) -> SysidModel:
+        model = make_model(name, history_u, history_y, seed=seed)
+        assert isinstance(model, PRSSM) and model.num_steps >= 1000  # the default budget
+        model.num_steps, model.num_samples = 20, 10
+        return model
+
+    monkeypatch.setattr(bench, "make_model", short)
+    dataset = build_dataset("synthetic3", load_catalog(CATALOG)["synthetic3"], RAW)
+    (row,) = run_benchmark([dataset], ["prssm"], [1], tmp_path / "b.json")["rows"]
+    assert row["iterations"] == 20
+    assert row["seconds_per_1000_iterations"] == pytest.approx(50 * row["train_seconds"])
+    assert math.isfinite(row["rmse"]) and math.isfinite(row["nll"])
+
+
+def test_history_longer_than_a_test_experiment_fails_before_training(
+    small_dataset: Dataset, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def never(*args: object, **kwargs: object) -> list[float]:
+        raise AssertionError("training started")
+
+    monkeypatch.setattr(PRSSM, "fit", never)
+    short = Dataset("short", small_dataset.experiments, Protocol(history_u=12, history_y=1))
+    with pytest.raises(ValueError, match="'short': test experiment 'test' has 10 samples"):
+        run_one(short, "prssm", 1, None)
 
 
 def test_markdown_marks_the_best_per_row() -> None:

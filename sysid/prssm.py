@@ -1,0 +1,551 @@
+r"""PR-SSM: a probabilistic recurrent state-space model with GP transitions.
+
+A Markovian latent state :math:`x_t \in \mathbb R^{D_x}` evolves by an independent sparse GP
+per dimension on top of a random walk (identity mean function), and the first ``Dy``
+dimensions are observed (eqs. 81-84):
+
+.. math::
+    x_{t+1} = x_t + f(x_t, u_t) + \epsilon_t,\quad f_d \mid z_d \sim
+        \mathcal N\big(k_d K_d^{-1} z_d,\; k_{d,**} - k_d K_d^{-1} k_d^\top\big),\quad
+        \epsilon_t \sim \mathcal N(0, \mathrm{diag}\,\sigma_x^2)
+
+    y_t = C x_t + \gamma_t,\quad C = [I, 0],\quad \gamma_t \sim \mathcal N(0, \mathrm{diag}\,
+        \sigma_y^2), \qquad z_d \sim \mathcal N(0, K_d),\ K_d = k_d(\zeta_d, \zeta_d)
+
+Inference is doubly stochastic variational inference (Sec. 8.2): the variational
+distribution keeps the true transition and replaces only the inducing outputs by
+:math:`q(z_d) = \mathcal N(\mu_d, \Sigma_d)` (diagonal) and the initial state by the output of
+a recognition model :math:`q(x_1 \mid y_{1:L}, u_{1:L})` (Sec. 8.3). As a Pyro program the
+transition noise is an explicit standard-normal site ``eps`` in both model and guide, and
+every latent state a deterministic function of ``(x_1, z, eps)``: the transition terms of
+the ELBO cancel exactly (eq. 135) and are never computed, and with
+:class:`pyro.infer.TraceMeanField_ELBO` the loss is
+
+.. math::
+    -\mathcal L = -\tfrac1N \sum_i \sum_t \log p(y_t \mid \tilde x_t^{(i)})
+        + \sum_d \mathrm{KL}(q(z_d) \,\|\, p(z_d)) + \mathrm{KL}(q(x_1) \,\|\, p(x_1))
+
+with ``N`` latent trajectories sampled recursively by reparametrization (eq. 92),
+gradients through time, and the local terms of a minibatch of subtrajectories scaled to
+the whole training set.
+
+References:
+    Doerr et al. (2018), "Probabilistic Recurrent State-Space Models", ICML;
+    Doerr (2021), Sec. 8, appendix C (Tables 5 and 6: the defaults below).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import pyro
+import pyro.distributions as dist
+import torch
+from pyro import poutine
+from pyro.nn import PyroModule, PyroParam
+from torch import Tensor, nn
+from torch.distributions import constraints
+
+from sysid.gp.kernels import Linear, SquaredExponential
+from sysid.gp.linalg import jitter_cholesky
+from sysid.gp.sparse import Callback
+from sysid.simulate import Predictive, Recording
+
+TransitionKernel = SquaredExponential | Linear
+
+DEFAULT_SUBTRAJECTORY_LENGTH = 100
+"""``T_sub`` of Table 6."""
+
+
+def default_latent_dim(output_dim: int) -> int:
+    """``Dx = max(4, 2 Dy)``: Table 6's 4 for the single-output benchmarks and 14 for SARCOS'
+    seven joints (a position and a velocity per measured output)."""
+    return max(4, 2 * output_dim)
+
+
+class TransitionModel(PyroModule):
+    """The generative model ``p``: GP transitions, observations and priors.
+
+    Args:
+        latent_dim: ``Dx``.
+        input_dim: ``Du``.
+        output_dim: ``Dy``.
+        num_inducing: ``P`` inducing inputs per latent dimension.
+        kernel: ``"se"`` (SE-ARD, Table 5's initialization) or ``"linear"``.
+        generator: seeds the inducing inputs.
+        jitter: relative jitter always on ``K_d`` (escalated if the factorization fails).
+    """
+
+    inducing: Tensor
+    """``zeta_d`` per latent dimension, shape ``(Dx, P, Dx + Du)``."""
+    process_noise: Tensor
+    """``sigma_x^2``, shape ``(Dx,)``."""
+    obs_noise: Tensor
+    """``sigma_y^2``, shape ``(Dy,)``."""
+
+    def __init__(
+        self,
+        latent_dim: int,
+        input_dim: int,
+        output_dim: int,
+        num_inducing: int,
+        *,
+        kernel: Literal["se", "linear"] = "se",
+        generator: torch.Generator | None = None,
+        jitter: float = 1e-6,
+    ) -> None:
+        super().__init__()
+        self.latent_dim, self.input_dim, self.output_dim = latent_dim, input_dim, output_dim
+        self.jitter = jitter
+        dim = latent_dim + input_dim
+        shape = (latent_dim, num_inducing, dim)
+        zeta = 4 * torch.rand(shape, generator=generator, dtype=torch.float64) - 2  # U(-2, 2)
+        self.inducing = PyroParam(zeta)  # type: ignore[assignment]
+        self.kernel: TransitionKernel = (
+            SquaredExponential(dim, latent_dim, lengthscale=math.sqrt(2.0), variance=0.5**2)
+            if kernel == "se"
+            else Linear(dim, latent_dim)
+        )
+        f64 = torch.float64
+        self.process_noise = PyroParam(  # type: ignore[assignment]
+            torch.full((latent_dim,), 0.002**2, dtype=f64), constraints.positive
+        )
+        self.obs_noise = PyroParam(  # type: ignore[assignment]
+            torch.full((output_dim,), 1.0**2, dtype=f64), constraints.positive
+        )
+
+    def factor(self) -> Tensor:
+        """Cholesky factor of ``K_d``, shape ``(Dx, P, P)``."""
+        gram = self.kernel.paired(self.inducing, self.inducing)
+        scale = gram.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None]
+        eye = torch.eye(gram.shape[-1], dtype=gram.dtype)
+        return jitter_cholesky(gram + self.jitter * scale * eye).factor
+
+    def prior_z(self, chol: Tensor) -> dist.MultivariateNormal:
+        """``p(z_d) = N(0, K_d)``, batch shape ``(Dx,)``, event ``(P,)``."""
+        return dist.MultivariateNormal(
+            torch.zeros(chol.shape[:-1], dtype=chol.dtype), scale_tril=chol
+        )
+
+    def rollout(self, x1: Tensor, z: Tensor, eps: Tensor, u: Tensor, chol: Tensor) -> Tensor:
+        """Latent trajectories, deterministic given the initial state, ``z`` and the noise.
+
+        Args:
+            x1: initial states, shape ``(S, B, Dx)``.
+            z: inducing outputs, shape ``(S, 1, Dx, P)`` (one function draw per sample).
+            eps: standard-normal transition noise, shape ``(S, B, T - 1, Dx)``.
+            u: inputs, shape ``(B, T, Du)``.
+            chol: :meth:`factor`.
+
+        Returns:
+            States, shape ``(S, B, T, Dx)``.
+        """
+        # Dimension-major layout: one (S B, D) x (D, P) product per latent dimension.
+        samples, batch, dx = x1.shape
+        alpha = torch.cholesky_solve(z.unsqueeze(-1), chol).squeeze(-1)  # K^-1 z, (S,1,Dx,P)
+        alpha = alpha.permute(2, 0, 1, 3)  # (Dx, S, 1, P)
+        eye = torch.eye(chol.shape[-1], dtype=chol.dtype)
+        precision = torch.cholesky_solve(eye.expand_as(chol), chol)  # (Dx, P, P)
+        noise = eps.permute(3, 0, 1, 2).reshape(dx, samples * batch, -1)  # (Dx, S B, T-1)
+        x = x1.permute(2, 0, 1).reshape(dx, samples * batch)
+        cross = self.kernel.cross_to(self.inducing)
+        process_noise = self.process_noise[:, None]
+        inputs = u.transpose(0, 1).repeat(1, samples, 1)  # (T, S B, Du), sample-major like x
+        states = [x]
+        for t in range(noise.shape[-1]):
+            k, prior_var = cross(torch.cat([x.T, inputs[t]], dim=-1))  # (Dx, S B, P), (Dx, S B)
+            shift = (k.view(dx, samples, batch, -1) * alpha).sum(-1).view(dx, -1)
+            var = (prior_var - ((k @ precision) * k).sum(-1)).clamp_min(0.0)
+            x = x + shift + (var + process_noise).sqrt() * noise[..., t]
+            states.append(x)
+        stacked = torch.stack(states).view(-1, dx, samples, batch)  # (T, Dx, S, B)
+        return stacked.permute(2, 3, 0, 1)
+
+    def forward(
+        self, u: Tensor, y: Tensor, num_samples: int, data_scale: float, kl_weight: float = 1.0
+    ) -> Tensor:
+        """The joint model of a minibatch of subtrajectories.
+
+        Args:
+            u: inputs, shape ``(B, T, Du)``.
+            y: observed outputs, shape ``(B, T, Dy)``.
+            num_samples: ``N`` latent trajectories per subtrajectory.
+            data_scale: weight of the local (per-subtrajectory) terms, training samples over
+                minibatch samples.
+            kl_weight: weight of the latent sites' terms (their KLs) relative to the data.
+
+        Returns:
+            The sampled latent states, shape ``(N, B, T, Dx)``.
+        """
+        chol = self.factor()
+        steps = y.shape[1]
+        with pyro.plate("samples", num_samples, dim=-2):
+            with poutine.scale(scale=kl_weight):
+                z = pyro.sample("z", self.prior_z(chol).to_event(1))  # type: ignore[no-untyped-call]
+            with pyro.plate("subtrajectories", y.shape[0], dim=-1), poutine.scale(scale=data_scale):
+                with poutine.scale(scale=kl_weight):
+                    x1 = pyro.sample("x1", _standard_normal(self.latent_dim))
+                    eps = pyro.sample("eps", _standard_normal(steps - 1, self.latent_dim))
+                x = self.rollout(x1, z, eps, u, chol)
+                observed = dist.Normal(x[..., : self.output_dim], self.obs_noise.sqrt())
+                likelihood = observed.to_event(2)  # type: ignore[no-untyped-call]
+                pyro.sample("y", likelihood, obs=y)
+        return x
+
+
+def _standard_normal(*shape: int) -> dist.Independent:
+    zeros = torch.zeros(shape, dtype=torch.float64)
+    normal = dist.Normal(zeros, torch.ones_like(zeros))
+    return normal.to_event(len(shape))  # type: ignore[no-untyped-call, no-any-return]
+
+
+class Recognition(nn.Module):
+    """``h(y_{1:L}, u_{1:L}) -> (mu_1, sigma_1)`` of eq. 94: a one-hidden-layer tanh network
+    on the first ``L`` samples. The mean is an offset from ``[y_1, 0]``, since ``C = [I, 0]``
+    makes the first ``Dy`` states the noise-free outputs.
+
+    Args:
+        window: ``L``.
+        input_dim: ``Du``.
+        output_dim: ``Dy``.
+        latent_dim: ``Dx``.
+        hidden: hidden units.
+        init_std: initial ``sigma_1``.
+    """
+
+    def __init__(
+        self,
+        window: int,
+        input_dim: int,
+        output_dim: int,
+        latent_dim: int,
+        *,
+        hidden: int = 32,
+        init_std: float = 0.1,
+    ) -> None:
+        super().__init__()
+        self.latent_dim, self.output_dim = latent_dim, output_dim
+        self.output_layer = nn.Linear(hidden, 2 * latent_dim, dtype=torch.float64)
+        self.net = nn.Sequential(
+            nn.Linear(window * (input_dim + output_dim), hidden, dtype=torch.float64),
+            nn.Tanh(),
+            self.output_layer,
+        )
+        with torch.no_grad():
+            self.output_layer.weight.mul_(0.1)
+            self.output_layer.bias.zero_()
+            self.output_layer.bias[latent_dim:] = math.log(math.expm1(init_std))  # softplus^-1
+
+    def forward(self, u: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+        """Mean and std of ``q(x_1)``, each ``(B, Dx)``, from ``u (B, L, Du)``, ``y (B, L, Dy)``."""
+        out = self.net(torch.cat([y, u], dim=-1).flatten(-2))
+        offset = torch.zeros(*y.shape[:-2], self.latent_dim, dtype=y.dtype)
+        offset[..., : self.output_dim] = y[..., 0, :]
+        std = nn.functional.softplus(out[..., self.latent_dim :]) + 1e-6
+        return offset + out[..., : self.latent_dim], std
+
+
+class VariationalPosterior(PyroModule):
+    """The guide ``q``: Gaussian inducing outputs and the recognition model (eqs. 85-86, 93).
+
+    Args:
+        latent_dim: ``Dx``.
+        input_dim: ``Du``.
+        output_dim: ``Dy``.
+        num_inducing: ``P``.
+        window: ``L`` of the recognition model.
+        generator: seeds the inducing output means.
+    """
+
+    z_loc: Tensor
+    """``mu_d``, shape ``(Dx, P)``."""
+    z_scale: Tensor
+    """``sqrt(diag Sigma_d)``, shape ``(Dx, P)``."""
+
+    def __init__(
+        self,
+        latent_dim: int,
+        input_dim: int,
+        output_dim: int,
+        num_inducing: int,
+        window: int,
+        *,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        self.window, self.latent_dim = window, latent_dim
+        shape = (latent_dim, num_inducing)
+        loc = 0.05 * torch.randn(shape, generator=generator, dtype=torch.float64)
+        self.z_loc = PyroParam(loc)  # type: ignore[assignment]
+        self.z_scale = PyroParam(  # type: ignore[assignment]
+            torch.full(shape, 0.01, dtype=torch.float64), constraints.positive
+        )
+        self.recognition = Recognition(window, input_dim, output_dim, latent_dim)
+
+    def q_z(self) -> dist.MultivariateNormal:
+        """``q(z_d)``, batch shape ``(Dx,)``, event ``(P,)``."""
+        return dist.MultivariateNormal(self.z_loc, scale_tril=torch.diag_embed(self.z_scale))
+
+    def q_x1(self, u: Tensor, y: Tensor) -> dist.Independent:
+        """``q(x_1 | y_{1:L}, u_{1:L})`` per subtrajectory ``u (B, T, Du)``, ``y (B, T, Dy)``."""
+        loc, std = self.recognition(u[:, : self.window], y[:, : self.window])
+        return dist.Normal(loc, std).to_event(1)  # type: ignore[no-untyped-call, no-any-return]
+
+    def forward(
+        self, u: Tensor, y: Tensor, num_samples: int, data_scale: float, kl_weight: float = 1.0
+    ) -> None:
+        """The guide of :meth:`TransitionModel.forward` (same arguments)."""
+        with pyro.plate("samples", num_samples, dim=-2):
+            with poutine.scale(scale=kl_weight):
+                pyro.sample("z", self.q_z().to_event(1))  # type: ignore[no-untyped-call]
+            local = poutine.scale(scale=data_scale * kl_weight)
+            with pyro.plate("subtrajectories", y.shape[0], dim=-1), local:
+                pyro.sample("x1", self.q_x1(u, y))
+                pyro.sample("eps", _standard_normal(y.shape[1] - 1, self.latent_dim))
+
+
+@dataclass(frozen=True)
+class SampledPrediction:
+    """Sample-based free simulation of observations."""
+
+    samples: Tensor
+    """Observation samples (with sensor noise), shape ``(S, B, T, Dy)``."""
+    mean: Tensor
+    """Predictive mean, shape ``(B, T, Dy)``."""
+    std: Tensor
+    """Predictive std (spread of the noise-free samples plus sensor noise), ``(B, T, Dy)``."""
+
+    def quantile(self, q: float | Tensor) -> Tensor:
+        """Empirical quantiles over the samples: ``(B, T, Dy)``, or ``(Q, B, T, Dy)`` for many."""
+        return torch.quantile(self.samples, torch.as_tensor(q, dtype=self.samples.dtype), dim=0)
+
+
+class PRSSM:
+    """PR-SSM with minibatched subtrajectories and a recognition model.
+
+    Args:
+        window: ``L``, the samples the recognition model sees (the dataset's history).
+        latent_dim: ``Dx`` (``None``: :func:`default_latent_dim`).
+        num_inducing: ``P``.
+        num_samples: ``N`` latent trajectories in the ELBO.
+        batch_size: ``N_batch`` subtrajectories per step.
+        subtrajectory_length: ``T_sub`` (``None``: 100, capped at the longest recording).
+        num_steps: Adam steps.
+        lr: Adam learning rate.
+        kl_weight: weight of the KL terms relative to the expected log-likelihood (1 is eq. 90).
+            The thesis' implementation sums the log-likelihood over the ``N`` samples instead
+            of averaging, i.e. weighs the KLs by ``1/N = 0.02``; at full weight ``q(z)`` widens
+            on the small benchmark sets until the data is explained as sensor noise.
+        predict_samples: ``S`` trajectories for predictions.
+        kernel: ``"se"`` or ``"linear"``.
+        seed: seeds initialization, minibatches and sampling.
+        monitor_every: steps between the free-simulation RMSEs reported to a callback.
+    """
+
+    def __init__(
+        self,
+        window: int,
+        *,
+        latent_dim: int | None = None,
+        num_inducing: int = 20,
+        num_samples: int = 50,
+        batch_size: int = 10,
+        subtrajectory_length: int | None = DEFAULT_SUBTRAJECTORY_LENGTH,
+        num_steps: int = 2000,
+        lr: float = 0.01,
+        kl_weight: float = 0.02,
+        predict_samples: int = 100,
+        kernel: Literal["se", "linear"] = "se",
+        seed: int = 0,
+        monitor_every: int = 100,
+    ) -> None:
+        if window < 1:
+            raise ValueError(f"recognition window must be >= 1, got {window}")
+        self.window, self.latent_dim, self.num_inducing = window, latent_dim, num_inducing
+        self.num_samples, self.batch_size = num_samples, batch_size
+        self.subtrajectory_length = subtrajectory_length
+        self.num_steps, self.lr, self.predict_samples = num_steps, lr, predict_samples
+        self.kl_weight = kl_weight
+        self.kernel, self.seed, self.monitor_every = kernel, seed, monitor_every
+        self.model: TransitionModel | None = None
+        self.guide: VariationalPosterior | None = None
+
+    @property
+    def lag(self) -> int:
+        return self.window
+
+    def build(self, input_dim: int, output_dim: int) -> None:
+        """Fresh model and guide with the defaults of Table 5 (seeded)."""
+        latent_dim = self.latent_dim or default_latent_dim(output_dim)
+        if latent_dim < output_dim:
+            raise ValueError(
+                f"latent dimension Dx={latent_dim} is smaller than the output dimension "
+                f"Dy={output_dim}; C = [I, 0] observes the first Dy states"
+            )
+        self.latent_dim = latent_dim
+        generator = torch.Generator().manual_seed(self.seed)
+        self.model = TransitionModel(
+            latent_dim,
+            input_dim,
+            output_dim,
+            self.num_inducing,
+            kernel=self.kernel,
+            generator=generator,
+        )
+        self.guide = VariationalPosterior(
+            latent_dim, input_dim, output_dim, self.num_inducing, self.window, generator=generator
+        )
+
+    def _parts(self) -> tuple[TransitionModel, VariationalPosterior]:
+        if self.model is None or self.guide is None:
+            raise RuntimeError("PR-SSM used before build/fit")
+        return self.model, self.guide
+
+    def subtrajectories(self, recordings: list[Recording]) -> tuple[Tensor, Tensor]:
+        """Every window of ``T_sub`` consecutive samples of every recording.
+
+        Returns:
+            Inputs ``(W, T_sub, Du)`` and outputs ``(W, T_sub, Dy)``.
+
+        Raises:
+            ValueError: for no recordings, mismatched dimensions, or ``T_sub`` longer than
+                every recording or not longer than the recognition window.
+        """
+        if not recordings:
+            raise ValueError("PR-SSM needs at least one training recording")
+        du, dy = recordings[0][0].shape[-1], recordings[0][1].shape[-1]
+        for i, (u, y) in enumerate(recordings):
+            if u.ndim != 2 or y.ndim != 2 or u.shape[0] != y.shape[0]:
+                raise ValueError(
+                    f"recording {i}: u {tuple(u.shape)}, y {tuple(y.shape)} must be "
+                    "(T, Du), (T, Dy)"
+                )
+            if (u.shape[1], y.shape[1]) != (du, dy):
+                raise ValueError(
+                    f"recording {i} has Du={u.shape[1]}, Dy={y.shape[1]}; the first "
+                    f"has Du={du}, Dy={dy}"
+                )
+        longest = max(y.shape[0] for _, y in recordings)
+        length = self.subtrajectory_length
+        length = min(DEFAULT_SUBTRAJECTORY_LENGTH, longest) if length is None else length
+        if length > longest:
+            raise ValueError(
+                f"subtrajectory length T_sub={length} is longer than every training "
+                f"recording (longest: {longest} samples)"
+            )
+        if length <= self.window:
+            raise ValueError(
+                f"subtrajectory length T_sub={length} must exceed the recognition "
+                f"window L={self.window}"
+            )
+        us, ys = [], []
+        for u, y in recordings:
+            if y.shape[0] >= length:
+                us.append(u.unfold(0, length, 1).transpose(-1, -2))
+                ys.append(y.unfold(0, length, 1).transpose(-1, -2))
+        return torch.cat(us), torch.cat(ys)
+
+    def fit(
+        self,
+        recordings: list[Recording],
+        *,
+        callback: Callback | None = None,
+        monitor: list[Recording] | None = None,
+    ) -> list[float]:
+        """Maximize the ELBO with Adam on random minibatches of subtrajectories.
+
+        Args:
+            recordings: normalized inputs ``(T, Du)`` and outputs ``(T, Dy)`` per experiment.
+            callback: called as ``callback(step, {"loss", "elbo"})`` every step and with
+                ``train_rmse`` (and ``test_rmse`` for ``monitor``) of a free simulation in
+                normalized units every ``monitor_every`` steps and after the last.
+            monitor: held-out recordings whose free-simulation RMSE the callback reports.
+
+        Returns:
+            The loss (negative ELBO per training sample) per step.
+        """
+        u_windows, y_windows = self.subtrajectories(recordings)
+        pyro.set_rng_seed(self.seed)  # the recognition network's initialization and sampling
+        self.build(u_windows.shape[-1], y_windows.shape[-1])
+        model, guide = self._parts()
+        generator = torch.Generator().manual_seed(self.seed)
+        total = sum(y.shape[0] for _, y in recordings)
+        data_scale = total / (self.batch_size * y_windows.shape[1])
+        elbo = pyro.infer.TraceMeanField_ELBO(max_plate_nesting=2)  # type: ignore[no-untyped-call]
+        loss_module = elbo(model, guide)
+        optimizer = torch.optim.Adam(loss_module.parameters(), lr=self.lr)
+        losses = []
+        for step in range(self.num_steps):
+            pick = torch.randint(y_windows.shape[0], (self.batch_size,), generator=generator)
+            optimizer.zero_grad()
+            batch = (u_windows[pick], y_windows[pick], self.num_samples, data_scale, self.kl_weight)
+            loss = loss_module(*batch)
+            loss = loss / self.num_samples  # the sum over the samples plate -> their mean
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"PR-SSM training diverged at step {step}")
+            loss.backward()
+            optimizer.step()
+            losses.append(float(loss.detach()) / total)
+            if callback is not None:
+                metrics = {"loss": losses[-1], "elbo": -float(loss.detach())}
+                last = step == self.num_steps - 1
+                if step % self.monitor_every == 0 or last:
+                    metrics["train_rmse"] = self._rmse(recordings)
+                    if monitor:
+                        metrics["test_rmse"] = self._rmse(monitor)
+                callback(step, metrics)
+        return losses
+
+    def _rmse(self, recordings: list[Recording]) -> float:
+        sq, count = 0.0, 0
+        for u, y in recordings:
+            pred = self.simulate(u, y[: self.window])
+            err = pred.mean[self.window :] - y[self.window :]
+            sq, count = sq + float((err**2).sum()), count + err.numel()
+        return math.sqrt(sq / count)
+
+    def sample(
+        self, u: Tensor, y_init: Tensor, num_samples: int | None = None
+    ) -> SampledPrediction:
+        """Free simulation from the recognition model's initial state.
+
+        Args:
+            u: inputs, shape ``(B, T, Du)``.
+            y_init: the first ``L`` outputs, shape ``(B, L, Dy)``.
+            num_samples: ``S`` (``None``: ``predict_samples``).
+
+        Returns:
+            Samples ``(S, B, T, Dy)`` and their mean and std ``(B, T, Dy)``.
+        """
+        model, guide = self._parts()
+        if y_init.shape[-2] != self.window:
+            raise ValueError(
+                f"y_init has {y_init.shape[-2]} samples; the recognition model "
+                f"needs L={self.window}"
+            )
+        if u.shape[-2] < self.window:
+            raise ValueError(f"{u.shape[-2]} input samples are fewer than L={self.window}")
+        count = num_samples or self.predict_samples
+        generator = torch.Generator().manual_seed(self.seed)
+        with torch.no_grad():
+            chol = model.factor()
+            loc, std = guide.recognition(u[:, : self.window], y_init)
+            x1 = loc + std * _randn(generator, count, *loc.shape)
+            q_z = guide.q_z()
+            z = q_z.loc + q_z.stddev * _randn(generator, count, 1, *q_z.loc.shape)
+            eps = _randn(generator, count, u.shape[0], u.shape[1] - 1, model.latent_dim)
+            states = model.rollout(x1, z, eps, u, chol)[..., : model.output_dim]
+            noise = model.obs_noise.sqrt() * _randn(generator, *states.shape)
+            var = states.var(0, unbiased=False) + model.obs_noise
+        return SampledPrediction(states + noise, states.mean(0), var.sqrt())
+
+    def simulate(self, u: Tensor, y_init: Tensor) -> Predictive:
+        """Free simulation of one experiment: ``u (T, Du)``, ``y_init (L, Dy)`` -> ``(T, Dy)``."""
+        pred = self.sample(u.unsqueeze(0), y_init.unsqueeze(0))
+        return Predictive(pred.mean[0], pred.std[0] ** 2)
+
+
+def _randn(generator: torch.Generator, *shape: int) -> Tensor:
+    return torch.randn(shape, generator=generator, dtype=torch.float64)

@@ -1,0 +1,161 @@
+"""PR-SSM: closed forms against Monte Carlo, Kalman prediction, shapes, determinism, learning."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torch.distributions import kl_divergence
+
+from sysid.prssm import PRSSM, default_latent_dim
+
+
+def _small(window: int = 2, **overrides: object) -> PRSSM:
+    config: dict[str, object] = {
+        "num_samples": 8,
+        "batch_size": 4,
+        "subtrajectory_length": 20,
+        "num_steps": 3,
+        "seed": 3,
+    }
+    config.update(overrides)
+    return PRSSM(window, **config)  # type: ignore[arg-type]
+
+
+def _recordings(count: int = 2, steps: int = 40, du: int = 1, dy: int = 1, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    return [
+        (
+            torch.randn(steps, du, generator=g, dtype=torch.float64),
+            torch.randn(steps, dy, generator=g, dtype=torch.float64),
+        )
+        for _ in range(count)
+    ]
+
+
+def test_inducing_kl_closed_form_equals_monte_carlo() -> None:
+    model = _small()
+    model.build(input_dim=2, output_dim=1)
+    prior_model, guide = model._parts()
+    g = torch.Generator().manual_seed(0)
+    guide.z_loc = 0.3 * torch.randn(guide.z_loc.shape, generator=g, dtype=torch.float64)
+    guide.z_scale = 0.05 + 0.2 * torch.rand(guide.z_scale.shape, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        q, p = guide.q_z(), prior_model.prior_z(prior_model.factor())
+        closed = kl_divergence(q, p).sum()
+        z = q.sample((100_000,))
+        log_ratio = (q.log_prob(z) - p.log_prob(z)).sum(-1)
+    mc, stderr = log_ratio.mean(), log_ratio.std() / math.sqrt(log_ratio.numel())
+    assert closed > 0
+    assert abs(float(mc - closed)) < 4 * float(stderr), (float(closed), float(mc), float(stderr))
+
+
+def test_linear_kernel_samples_match_kalman_prediction() -> None:
+    """A linear kernel with as many inducing inputs as input dimensions makes the GP
+    transition exactly linear: ``x_{t+1} = x_t + Z [x_t; u_t] + eps`` with ``Z`` the inducing
+    outputs (inducing inputs = identity). With ``q(z)`` collapsed to a point, free simulation
+    is the open-loop Kalman prediction."""
+    dx, du, dy, steps, samples = 2, 1, 1, 12, 40_000
+    model = PRSSM(1, latent_dim=dx, num_inducing=dx + du, kernel="linear", seed=0)
+    model.build(input_dim=du, output_dim=dy)
+    transition, guide = model._parts()
+    transition.inducing = torch.eye(dx + du, dtype=torch.float64).expand(dx, -1, -1).clone()
+    transition.kernel.weight = torch.tensor([[0.5, 1.0, 2.0], [1.5, 0.7, 1.0]], dtype=torch.float64)
+    transition.process_noise = torch.tensor([0.01, 0.02], dtype=torch.float64)
+    transition.obs_noise = torch.tensor([0.05], dtype=torch.float64)
+    z = torch.tensor([[-0.1, 0.2, 0.5], [-0.3, -0.2, 0.3]], dtype=torch.float64)
+    guide.z_loc = z
+    guide.z_scale = torch.full_like(z, 1e-12)
+    # recognition output: constant offset from [y_1, 0] with a fixed std
+    last = guide.recognition.output_layer
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.copy_(
+            torch.tensor([0.1, -0.2, math.log(math.expm1(0.3)), math.log(math.expm1(0.2))])
+        )
+    model.predict_samples = samples
+    u = torch.sin(0.7 * torch.arange(steps, dtype=torch.float64))[:, None]
+    y_init = torch.tensor([[0.4]], dtype=torch.float64)
+    pred = model.sample(u[None], y_init[None])
+
+    a = torch.eye(dx, dtype=torch.float64) + z[:, :dx]
+    b = z[:, dx:]
+    mean = torch.tensor([0.5, -0.2], dtype=torch.float64)
+    cov = torch.diag(torch.tensor([0.3, 0.2], dtype=torch.float64) ** 2)
+    for t in range(steps):
+        y_mean, y_var = mean[0], cov[0, 0] + 0.05
+        std_err = math.sqrt(float(y_var) / samples)
+        assert abs(float(pred.mean[0, t, 0] - y_mean)) < 4 * std_err, t
+        assert abs(float(pred.std[0, t, 0] ** 2 / y_var) - 1) < 0.04, t
+        # the sampled observations (with sensor noise) have the same moments
+        assert abs(float(pred.samples[:, 0, t, 0].var() / y_var) - 1) < 0.04, t
+        mean = a @ mean + b @ u[t]
+        cov = a @ cov @ a.T + torch.diag(torch.tensor([0.01, 0.02], dtype=torch.float64))
+
+
+def test_mimo_shapes() -> None:
+    model = _small(window=3)
+    model.fit(_recordings(du=2, dy=3))
+    assert model.latent_dim == default_latent_dim(3) == 6
+    u = torch.randn(5, 15, 2, dtype=torch.float64)
+    y_init = torch.randn(5, 3, 3, dtype=torch.float64)
+    pred = model.sample(u, y_init, num_samples=7)
+    assert pred.samples.shape == (7, 5, 15, 3)
+    assert pred.mean.shape == pred.std.shape == (5, 15, 3)
+    assert pred.quantile(torch.tensor([0.05, 0.5, 0.95])).shape == (3, 5, 15, 3)
+    single = model.simulate(u[0], y_init[0])
+    assert single.mean.shape == single.var.shape == (15, 3)
+    assert torch.isfinite(pred.samples).all() and (pred.std > 0).all()
+
+
+def test_same_seed_same_elbo_trace() -> None:
+    recordings = _recordings()
+    seen: list[dict[str, float]] = []
+    first = _small(num_steps=6).fit(recordings, callback=lambda s, m: seen.append(m))
+    second = _small(num_steps=6).fit(recordings)
+    other = _small(num_steps=6, seed=4).fit(recordings)
+    assert first == second
+    assert first != other
+    assert len(seen) == 6 and {"loss", "elbo", "train_rmse"} <= set(seen[0])
+
+
+def test_learns_free_response_of_linear_two_state_system() -> None:
+    """A damped oscillator (two states, one measured) driven by a random step input."""
+    g = torch.Generator().manual_seed(1)
+    a = torch.tensor([[0.9, 0.2], [-0.2, 0.9]], dtype=torch.float64)
+    b = torch.tensor([0.0, 0.1], dtype=torch.float64)
+
+    def experiment(steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+        levels = torch.randn(steps // 20 + 1, generator=g, dtype=torch.float64)
+        u = levels.repeat_interleave(20)[:steps, None]
+        x = torch.zeros(2, dtype=torch.float64)
+        ys = []
+        for t in range(steps):
+            ys.append(x[0] + 0.02 * torch.randn((), generator=g, dtype=torch.float64))
+            x = a @ x + b * u[t, 0]
+        y = torch.stack(ys)[:, None]
+        return u, y
+
+    train = [experiment(300) for _ in range(2)]
+    test_u, test_y = experiment(200)
+    scale = train[0][1].std()
+    train = [(u, y / scale) for u, y in train]
+    test_y = test_y / scale
+    model = PRSSM(4, subtrajectory_length=50, num_steps=400, lr=0.02, num_samples=10, seed=0)
+    model.fit(train)
+    pred = model.simulate(test_u, test_y[:4])
+    rmse = float(((pred.mean[4:] - test_y[4:]) ** 2).mean().sqrt())
+    assert rmse < 0.35 * float(test_y[4:].std()), rmse
+
+
+def test_bad_configurations_fail_before_training() -> None:
+    recordings = _recordings(dy=3)
+    with pytest.raises(ValueError, match="Dx=2 is smaller than the output dimension Dy=3"):
+        _small(latent_dim=2).fit(recordings)
+    with pytest.raises(ValueError, match="T_sub=50 is longer than every training recording"):
+        _small(subtrajectory_length=50).fit(recordings)
+    with pytest.raises(ValueError, match="must exceed the recognition window"):
+        _small(window=20).fit(recordings)
+    with pytest.raises(ValueError, match="Du=2"):
+        _small().fit([_recordings()[0], _recordings(du=2)[0]])
