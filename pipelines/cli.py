@@ -209,7 +209,7 @@ def bench_sysid(
         str, typer.Option(help="Comma-separated names, or a group: real, synthetic, all.")
     ] = "real",
     models: Annotated[
-        str, typer.Option(help="Comma-separated: arx, gp-narx, msgp.")
+        str, typer.Option(help="Comma-separated: arx, gp-narx, msgp, prssm.")
     ] = "arx,gp-narx,msgp",
     seeds: Annotated[str, typer.Option(help="A count N (seeds 1..N) or a list '1,2,3'.")] = "5",
     json_path: Annotated[Path, typer.Option("--json", help="Output JSON file.")] = Path(

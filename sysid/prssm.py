@@ -331,13 +331,16 @@ class PRSSM:
         num_inducing: ``P``.
         num_samples: ``N`` latent trajectories in the ELBO.
         batch_size: ``N_batch`` subtrajectories per step.
-        subtrajectory_length: ``T_sub`` (``None``: 100, capped at the longest recording).
+        subtrajectory_length: ``T_sub`` (``None``: 100, capped at the median recording).
         num_steps: Adam steps.
-        lr: Adam learning rate.
+        lr: initial Adam learning rate.
+        lr_final: learning rate of the last step (exponential decay from ``lr``).
         kl_weight: weight of the KL terms relative to the expected log-likelihood (1 is eq. 90).
             The thesis' implementation sums the log-likelihood over the ``N`` samples instead
             of averaging, i.e. weighs the KLs by ``1/N = 0.02``; at full weight ``q(z)`` widens
             on the small benchmark sets until the data is explained as sensor noise.
+        max_grad_norm: clip of the gradient norm of the per-sample loss (backpropagation
+            through time occasionally spikes; unclipped, ballbeam diverged at lr 0.03).
         predict_samples: ``S`` trajectories for predictions.
         kernel: ``"se"`` or ``"linear"``.
         seed: seeds initialization, minibatches and sampling.
@@ -353,9 +356,11 @@ class PRSSM:
         num_samples: int = 50,
         batch_size: int = 10,
         subtrajectory_length: int | None = DEFAULT_SUBTRAJECTORY_LENGTH,
-        num_steps: int = 2000,
-        lr: float = 0.01,
+        num_steps: int = 300,
+        lr: float = 0.03,
+        lr_final: float = 0.01,
         kl_weight: float = 0.02,
+        max_grad_norm: float = 1.0,
         predict_samples: int = 100,
         kernel: Literal["se", "linear"] = "se",
         seed: int = 0,
@@ -367,7 +372,7 @@ class PRSSM:
         self.num_samples, self.batch_size = num_samples, batch_size
         self.subtrajectory_length = subtrajectory_length
         self.num_steps, self.lr, self.predict_samples = num_steps, lr, predict_samples
-        self.kl_weight = kl_weight
+        self.kl_weight, self.max_grad_norm, self.lr_final = kl_weight, max_grad_norm, lr_final
         self.kernel, self.seed, self.monitor_every = kernel, seed, monitor_every
         self.model: TransitionModel | None = None
         self.guide: VariationalPosterior | None = None
@@ -427,9 +432,11 @@ class PRSSM:
                     f"recording {i} has Du={u.shape[1]}, Dy={y.shape[1]}; the first "
                     f"has Du={du}, Dy={dy}"
                 )
-        longest = max(y.shape[0] for _, y in recordings)
+        lengths = sorted(y.shape[0] for _, y in recordings)
+        longest, median = lengths[-1], lengths[len(lengths) // 2]
         length = self.subtrajectory_length
-        length = min(DEFAULT_SUBTRAJECTORY_LENGTH, longest) if length is None else length
+        # capped at the median so that most recordings contribute windows (SARCOS: 67)
+        length = min(DEFAULT_SUBTRAJECTORY_LENGTH, median) if length is None else length
         if length > longest:
             raise ValueError(
                 f"subtrajectory length T_sub={length} is longer than every training "
@@ -475,7 +482,11 @@ class PRSSM:
         data_scale = total / (self.batch_size * y_windows.shape[1])
         elbo = pyro.infer.TraceMeanField_ELBO(max_plate_nesting=2)  # type: ignore[no-untyped-call]
         loss_module = elbo(model, guide)
-        optimizer = torch.optim.Adam(loss_module.parameters(), lr=self.lr)
+        parameters = list(loss_module.parameters())
+        optimizer = torch.optim.Adam(parameters, lr=self.lr)
+        # decay to lr_final: the minibatch noise in the last steps decides the final model
+        decay = (self.lr_final / self.lr) ** (1 / max(1, self.num_steps - 1))
+        schedule = torch.optim.lr_scheduler.ExponentialLR(optimizer, decay)
         losses = []
         for step in range(self.num_steps):
             pick = torch.randint(y_windows.shape[0], (self.batch_size,), generator=generator)
@@ -485,11 +496,17 @@ class PRSSM:
             loss = loss / self.num_samples  # the sum over the samples plate -> their mean
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"PR-SSM training diverged at step {step}")
-            loss.backward()
+            (loss / total).backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(parameters, self.max_grad_norm)
             optimizer.step()
+            schedule.step()
             losses.append(float(loss.detach()) / total)
             if callback is not None:
-                metrics = {"loss": losses[-1], "elbo": -float(loss.detach())}
+                metrics = {
+                    "loss": losses[-1],
+                    "elbo": -float(loss.detach()),
+                    "grad_norm": float(grad_norm),
+                }
                 last = step == self.num_steps - 1
                 if step % self.monitor_every == 0 or last:
                     metrics["train_rmse"] = self._rmse(recordings)
