@@ -142,11 +142,12 @@ def test_learns_free_response_of_linear_two_state_system() -> None:
     scale = train[0][1].std()
     train = [(u, y / scale) for u, y in train]
     test_y = test_y / scale
-    model = PRSSM(4, subtrajectory_length=50, num_steps=400, lr=0.02, num_samples=10, seed=0)
+    model = PRSSM(4, subtrajectory_length=40, num_steps=200, num_samples=10, seed=0)
     model.fit(train)
     pred = model.simulate(test_u, test_y[:4])
     rmse = float(((pred.mean[4:] - test_y[4:]) ** 2).mean().sqrt())
-    assert rmse < 0.35 * float(test_y[4:].std()), rmse
+    # predicting the mean scores 1.0; the trained model about 0.13
+    assert rmse < 0.25 * float(test_y[4:].std()), rmse
 
 
 def test_bad_configurations_fail_before_training() -> None:
