@@ -28,17 +28,19 @@ class BenchmarkRow:
     dataset: str
     model: str
     seed: int
-    rmse: float
-    """Free-simulation RMSE on the test data, original units."""
-    nll: float
+    rmse: float | None
+    """Free-simulation RMSE on the test data, original units (``None``: diverged)."""
+    nll: float | None
     """Gaussian negative log predictive density per sample, original units."""
-    coverage95: float
+    coverage95: float | None
     """Share of test samples inside the 95 % predictive interval."""
     train_seconds: float
     predict_seconds: float
     iterations: int
     """Optimizer iterations of the training (0 for closed-form fits)."""
     seconds_per_1000_iterations: float | None
+    failure: str | None = None
+    """Why the free simulation has no metrics (it left the floating-point range)."""
 
 
 def run_one(dataset: Dataset, model_name: str, seed: int, figure_dir: Path | None) -> BenchmarkRow:
@@ -67,7 +69,15 @@ def _run_one(dataset: Dataset, model_name: str, seed: int, figure_dir: Path | No
     iterations = len(model.fit(recordings))
     train_seconds = time.perf_counter() - start
     start = time.perf_counter()
-    predictions = predict_test(model, dataset)
+    speed = 1000 * train_seconds / iterations if iterations else None
+    try:
+        predictions = predict_test(model, dataset)
+    except FloatingPointError as error:  # an unstable model's free simulation diverged
+        seconds = time.perf_counter() - start
+        return BenchmarkRow(
+            dataset.name, model_name, seed, None, None, None, train_seconds, seconds,
+            iterations, speed, str(error),
+        )  # fmt: skip
     predict_seconds = time.perf_counter() - start
     score = metrics(predictions)
     if figure_dir is not None:
@@ -78,17 +88,9 @@ def _run_one(dataset: Dataset, model_name: str, seed: int, figure_dir: Path | No
             figure_dir / f"{dataset.name}-{model_name}.html",
         )
     return BenchmarkRow(
-        dataset.name,
-        model_name,
-        seed,
-        score.rmse,
-        score.nll,
-        score.coverage95,
-        train_seconds,
-        predict_seconds,
-        iterations,
-        1000 * train_seconds / iterations if iterations else None,
-    )
+        dataset.name, model_name, seed, score.rmse, score.nll, score.coverage95,
+        train_seconds, predict_seconds, iterations, speed,
+    )  # fmt: skip
 
 
 def summarize(rows: list[BenchmarkRow]) -> list[dict[str, Any]]:
@@ -103,8 +105,13 @@ def summarize(rows: list[BenchmarkRow]) -> list[dict[str, Any]]:
             "model": model,
             "seeds": [r.seed for r in group],
         }
+        entry["diverged"] = sum(r.failure is not None for r in group)
         for key in ("rmse", "nll", "coverage95", "train_seconds", "predict_seconds"):
-            values = np.array([getattr(r, key) for r in group])
+            raw = [getattr(r, key) for r in group]
+            if None in raw:  # a mean over the seeds that did not diverge would flatter
+                entry[f"{key}_mean"] = entry[f"{key}_std"] = None
+                continue
+            values = np.array(raw)
             entry[f"{key}_mean"], entry[f"{key}_std"] = float(values.mean()), float(values.std())
         summary.append(entry)
     return summary
@@ -117,12 +124,17 @@ def markdown_table(summary: list[dict[str, Any]], metric: str = "rmse") -> str:
     cell = {(s["dataset"], s["model"]): s for s in summary}
     lines = ["| dataset | " + " | ".join(models) + " |", "|---" * (len(models) + 1) + "|"]
     for d in datasets:
-        present = [m for m in models if (d, m) in cell]
-        best = min(present, key=lambda m: cell[d, m][f"{metric}_mean"])
+        scored = [m for m in models if (d, m) in cell and cell[d, m][f"{metric}_mean"] is not None]
+        best = min(scored, key=lambda m: cell[d, m][f"{metric}_mean"], default=None)
         cells = []
         for m in models:
             if (d, m) not in cell:
                 cells.append("n.a.")
+                continue
+            if cell[d, m][f"{metric}_mean"] is None:
+                cells.append(
+                    f"diverged ({cell[d, m]['diverged']}/{len(cell[d, m]['seeds'])} seeds)"
+                )
                 continue
             text = f"{cell[d, m][f'{metric}_mean']:.3f} ({cell[d, m][f'{metric}_std']:.3f})"
             cells.append(f"**{text}**" if m == best else text)

@@ -103,12 +103,12 @@ def predict_test(model: Simulator, dataset: Dataset) -> list[ExperimentPredictio
         u, y = normalized(e, norm)
         with torch.no_grad():
             pred = model.simulate(u, y[: model.lag])
-        mean = pred.mean.numpy() * norm.y_std + norm.y_mean
-        std = np.sqrt(pred.var.numpy()) * norm.y_std
-        if not (np.isfinite(mean).all() and np.isfinite(std).all()):
+        mean, var = pred.mean.numpy(), pred.var.numpy()
+        if not (np.isfinite(mean).all() and np.isfinite(var).all() and (var >= 0).all()):
             raise FloatingPointError(
                 f"dataset '{dataset.name}': non-finite prediction on '{e.name}'"
             )
+        mean, std = mean * norm.y_std + norm.y_mean, np.sqrt(var) * norm.y_std
         predictions.append(ExperimentPrediction(e.name, e.t, e.y, mean, std, model.lag))
     return predictions
 

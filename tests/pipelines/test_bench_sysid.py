@@ -36,6 +36,7 @@ def test_benchmark_outputs(tmp_path: Path) -> None:
             "predict_seconds",
             "iterations",
             "seconds_per_1000_iterations",
+            "failure",
         }
         assert row["rmse"] > 0 and 0 <= row["coverage95"] <= 1
     gp = [r for r in saved["rows"] if r["model"] == "gp-narx"]
@@ -76,6 +77,17 @@ def test_history_longer_than_a_test_experiment_fails_before_training(
     short = Dataset("short", small_dataset.experiments, Protocol(history_u=12, history_y=1))
     with pytest.raises(ValueError, match="'short': test experiment 'test' has 10 samples"):
         run_one(short, "prssm", 1, None)
+
+
+def test_a_diverging_free_simulation_is_a_row_not_a_crash(tmp_path: Path) -> None:
+    """ARX identified on SARCOS is unstable: its free simulation overflows."""
+    dataset = build_dataset("sarcos", load_catalog(CATALOG)["sarcos"], RAW)
+    result = run_benchmark([dataset], ["arx"], [1], tmp_path / "b.json")
+    (row,) = result["rows"]
+    assert row["rmse"] is None and "non-finite prediction" in row["failure"]
+    (summary,) = result["summary"]
+    assert summary["rmse_mean"] is None and summary["diverged"] == 1
+    assert "| sarcos | diverged (1/1 seeds) |" in (tmp_path / "b.md").read_text()
 
 
 def test_markdown_marks_the_best_per_row() -> None:
