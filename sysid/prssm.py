@@ -65,14 +65,25 @@ def default_latent_dim(output_dim: int) -> int:
     return max(4, 2 * output_dim)
 
 
+@dataclass(frozen=True)
+class Dimensions:
+    """The sizes of one PR-SSM."""
+
+    latent: int
+    """``Dx``."""
+    input: int
+    """``Du``."""
+    output: int
+    """``Dy``."""
+    inducing: int
+    """``P`` inducing inputs per latent dimension."""
+
+
 class TransitionModel(PyroModule):
     """The generative model ``p``: GP transitions, observations and priors.
 
     Args:
-        latent_dim: ``Dx``.
-        input_dim: ``Du``.
-        output_dim: ``Dy``.
-        num_inducing: ``P`` inducing inputs per latent dimension.
+        dims: ``Dx``, ``Du``, ``Dy`` and ``P``.
         kernel: ``"se"`` (SE-ARD, Table 5's initialization) or ``"linear"``.
         generator: seeds the inducing inputs.
         jitter: relative jitter always on ``K_d`` (escalated if the factorization fails).
@@ -87,20 +98,16 @@ class TransitionModel(PyroModule):
 
     def __init__(
         self,
-        latent_dim: int,
-        input_dim: int,
-        output_dim: int,
-        num_inducing: int,
+        dims: Dimensions,
         *,
         kernel: Literal["se", "linear"] = "se",
         generator: torch.Generator | None = None,
         jitter: float = 1e-6,
     ) -> None:
         super().__init__()
-        self.latent_dim, self.input_dim, self.output_dim = latent_dim, input_dim, output_dim
-        self.jitter = jitter
-        dim = latent_dim + input_dim
-        shape = (latent_dim, num_inducing, dim)
+        self.latent_dim, self.output_dim, self.jitter = dims.latent, dims.output, jitter
+        latent_dim, dim = dims.latent, dims.latent + dims.input
+        shape = (latent_dim, dims.inducing, dim)
         zeta = 4 * torch.rand(shape, generator=generator, dtype=torch.float64) - 2  # U(-2, 2)
         self.inducing = PyroParam(zeta)  # type: ignore[assignment]
         self.kernel: TransitionKernel = (
@@ -113,7 +120,7 @@ class TransitionModel(PyroModule):
             torch.full((latent_dim,), 0.002**2, dtype=f64), constraints.positive
         )
         self.obs_noise = PyroParam(  # type: ignore[assignment]
-            torch.full((output_dim,), 1.0**2, dtype=f64), constraints.positive
+            torch.full((dims.output,), 1.0**2, dtype=f64), constraints.positive
         )
 
     def factor(self) -> Tensor:
@@ -251,10 +258,7 @@ class VariationalPosterior(PyroModule):
     """The guide ``q``: Gaussian inducing outputs and the recognition model (eqs. 85-86, 93).
 
     Args:
-        latent_dim: ``Dx``.
-        input_dim: ``Du``.
-        output_dim: ``Dy``.
-        num_inducing: ``P``.
+        dims: ``Dx``, ``Du``, ``Dy`` and ``P``.
         window: ``L`` of the recognition model.
         generator: seeds the inducing output means.
     """
@@ -265,24 +269,17 @@ class VariationalPosterior(PyroModule):
     """``sqrt(diag Sigma_d)``, shape ``(Dx, P)``."""
 
     def __init__(
-        self,
-        latent_dim: int,
-        input_dim: int,
-        output_dim: int,
-        num_inducing: int,
-        window: int,
-        *,
-        generator: torch.Generator | None = None,
+        self, dims: Dimensions, window: int, *, generator: torch.Generator | None = None
     ) -> None:
         super().__init__()
-        self.window, self.latent_dim = window, latent_dim
-        shape = (latent_dim, num_inducing)
+        self.window, self.latent_dim = window, dims.latent
+        shape = (dims.latent, dims.inducing)
         loc = 0.05 * torch.randn(shape, generator=generator, dtype=torch.float64)
         self.z_loc = PyroParam(loc)  # type: ignore[assignment]
         self.z_scale = PyroParam(  # type: ignore[assignment]
             torch.full(shape, 0.01, dtype=torch.float64), constraints.positive
         )
-        self.recognition = Recognition(window, input_dim, output_dim, latent_dim)
+        self.recognition = Recognition(window, dims.input, dims.output, dims.latent)
 
     def q_z(self) -> dist.MultivariateNormal:
         """``q(z_d)``, batch shape ``(Dx,)``, event ``(P,)``."""
@@ -391,17 +388,9 @@ class PRSSM:
             )
         self.latent_dim = latent_dim
         generator = torch.Generator().manual_seed(self.seed)
-        self.model = TransitionModel(
-            latent_dim,
-            input_dim,
-            output_dim,
-            self.num_inducing,
-            kernel=self.kernel,
-            generator=generator,
-        )
-        self.guide = VariationalPosterior(
-            latent_dim, input_dim, output_dim, self.num_inducing, self.window, generator=generator
-        )
+        dims = Dimensions(latent_dim, input_dim, output_dim, self.num_inducing)
+        self.model = TransitionModel(dims, kernel=self.kernel, generator=generator)
+        self.guide = VariationalPosterior(dims, self.window, generator=generator)
 
     def _parts(self) -> tuple[TransitionModel, VariationalPosterior]:
         if self.model is None or self.guide is None:
