@@ -353,7 +353,7 @@ class PRSSM:
         num_samples: int = 50,
         batch_size: int = 10,
         subtrajectory_length: int | None = DEFAULT_SUBTRAJECTORY_LENGTH,
-        num_steps: int = 300,
+        num_steps: int = 150,
         lr: float = 0.03,
         lr_final: float = 0.01,
         kl_weight: float = 0.02,

@@ -55,7 +55,7 @@ def test_prssm_rows_report_iteration_speed(tmp_path: Path, monkeypatch: pytest.M
 
     def short(name: str, history_u: int, history_y: int, *, seed: int) -> SysidModel:
         model = make_model(name, history_u, history_y, seed=seed)
-        assert isinstance(model, PRSSM) and model.num_steps == 300  # the default budget
+        assert isinstance(model, PRSSM) and model.num_steps == 150  # the default budget
         model.num_steps, model.num_samples = 20, 10
         return model
 
