@@ -80,15 +80,8 @@ class SquaredExponential(PyroModule):
         Returns:
             Shape ``(..., E, N, M)``.
         """
-        a = x1 / self.lengthscale[:, None, :]
-        b = x2 / self.lengthscale[:, None, :]
-        sq = (a * a).sum(-1)[..., :, None] + (b * b).sum(-1)[..., None, :]
-        sq = sq - 2 * a @ b.transpose(-1, -2)
-        return self.variance[:, None, None] * torch.exp(-0.5 * sq.clamp_min(0.0))
-
-    def paired_diag(self, x: Tensor) -> Tensor:
-        """Prior variances at ``x`` of shape ``(..., E, N, D)``; returns ``(..., E, N)``."""
-        return self.variance[:, None].expand(x.shape[:-1])
+        scale = self.lengthscale[:, None, :]
+        return _se_scaled(x1 / scale, x2 / scale, self.variance)
 
     def cross_to(self, inducing: Tensor) -> CrossCovariance:
         """``x -> (k_e(x, inducing_e), k_e(x, x))`` for many calls with the same inducing inputs.
@@ -103,13 +96,14 @@ class SquaredExponential(PyroModule):
         b = inducing * inv_l
         b_t = b.transpose(-1, -2)
         # log k = log s^2 - |a|^2/2 - |b|^2/2 + a.b, with the x-free part computed once
-        offset = self.variance.log()[:, None, None] - 0.5 * (b * b).sum(-1)[:, None, :]
+        log_variance = self.variance.log()[:, None, None]
+        offset = log_variance - 0.5 * (b * b).sum(-1)[:, None, :]
         variance = self.variance[:, None]
 
         def cross(x: Tensor) -> tuple[Tensor, Tensor]:
             a = x * inv_l  # (E, N, D)
             log_k = torch.baddbmm(offset - 0.5 * (a * a).sum(-1, keepdim=True), a, b_t)
-            return log_k.clamp_max(variance.log()[..., None]).exp(), variance.expand(-1, x.shape[0])
+            return log_k.clamp_max(log_variance).exp(), variance.expand(-1, x.shape[0])
 
         return cross
 
@@ -126,8 +120,12 @@ def se_covariance(x1: Tensor, x2: Tensor, lengthscale: Tensor, variance: Tensor)
     Returns:
         Shape ``(..., E, N, M)``.
     """
-    a = x1.unsqueeze(-3) / lengthscale[:, None, :]  # (..., E, N, D)
-    b = x2.unsqueeze(-3) / lengthscale[:, None, :]
+    scale = lengthscale[:, None, :]
+    return _se_scaled(x1.unsqueeze(-3) / scale, x2.unsqueeze(-3) / scale, variance)
+
+
+def _se_scaled(a: Tensor, b: Tensor, variance: Tensor) -> Tensor:
+    """SE covariance of lengthscale-scaled inputs ``(..., E, N, D)``, ``(..., E, M, D)``."""
     sq = (a * a).sum(-1)[..., :, None] + (b * b).sum(-1)[..., None, :] - 2 * a @ b.transpose(-1, -2)
     return variance[:, None, None] * torch.exp(-0.5 * sq.clamp_min(0.0))
 
@@ -161,10 +159,6 @@ class Linear(PyroModule):
         """As :meth:`SquaredExponential.paired`: ``(..., E, N, D), (..., E, M, D)`` to
         ``(..., E, N, M)``."""
         return (x1 * self.weight[:, None, :]) @ x2.transpose(-1, -2)
-
-    def paired_diag(self, x: Tensor) -> Tensor:
-        """Prior variances at ``x`` of shape ``(..., E, N, D)``; returns ``(..., E, N)``."""
-        return (x * x * self.weight[:, None, :]).sum(-1)
 
     def cross_to(self, inducing: Tensor) -> CrossCovariance:
         """As :meth:`SquaredExponential.cross_to`."""
