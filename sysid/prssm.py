@@ -365,7 +365,7 @@ class PRSSM:
     ) -> None:
         if window < 1:
             raise ValueError(f"recognition window must be >= 1, got {window}")
-        self.window, self.latent_dim, self.num_inducing = window, latent_dim, num_inducing
+        self.window, self.requested_latent_dim, self.num_inducing = window, latent_dim, num_inducing
         self.num_samples, self.batch_size = num_samples, batch_size
         self.subtrajectory_length = subtrajectory_length
         self.num_steps, self.lr, self.predict_samples = num_steps, lr, predict_samples
@@ -378,15 +378,19 @@ class PRSSM:
     def lag(self) -> int:
         return self.window
 
+    @property
+    def latent_dim(self) -> int | None:
+        """``Dx`` of the built model (before :meth:`build`: the requested one, maybe ``None``)."""
+        return self.requested_latent_dim if self.model is None else self.model.latent_dim
+
     def build(self, input_dim: int, output_dim: int) -> None:
         """Fresh model and guide with the defaults of Table 5 (seeded)."""
-        latent_dim = self.latent_dim or default_latent_dim(output_dim)
+        latent_dim = self.requested_latent_dim or default_latent_dim(output_dim)
         if latent_dim < output_dim:
             raise ValueError(
                 f"latent dimension Dx={latent_dim} is smaller than the output dimension "
                 f"Dy={output_dim}; C = [I, 0] observes the first Dy states"
             )
-        self.latent_dim = latent_dim
         generator = torch.Generator().manual_seed(self.seed)
         dims = Dimensions(latent_dim, input_dim, output_dim, self.num_inducing)
         self.model = TransitionModel(dims, kernel=self.kernel, generator=generator)
@@ -454,9 +458,9 @@ class PRSSM:
 
         Args:
             recordings: normalized inputs ``(T, Du)`` and outputs ``(T, Dy)`` per experiment.
-            callback: called as ``callback(step, {"loss", "elbo"})`` every step and with
-                ``train_rmse`` (and ``test_rmse`` for ``monitor``) of a free simulation in
-                normalized units every ``monitor_every`` steps and after the last.
+            callback: called as ``callback(step, {"loss", "elbo", "grad_norm"})`` every step,
+                with ``train_rmse`` (and ``test_rmse`` for ``monitor``) of a free simulation
+                in normalized units every ``monitor_every`` steps and after the last.
             monitor: held-out recordings whose free-simulation RMSE the callback reports.
 
         Returns:

@@ -160,3 +160,11 @@ def test_bad_configurations_fail_before_training() -> None:
         _small(window=20).fit(recordings)
     with pytest.raises(ValueError, match="Du=2"):
         _small().fit([_recordings()[0], _recordings(du=2)[0]])
+
+
+def test_refit_derives_the_latent_dimension_again() -> None:
+    model = _small()
+    model.fit(_recordings(dy=1))
+    assert model.latent_dim == 4
+    model.fit(_recordings(dy=3))
+    assert model.latent_dim == 6 and model.requested_latent_dim is None
