@@ -1,96 +1,42 @@
-"""The system-identification benchmark: free simulation on test data over a grid of
-(dataset, model, seed), written as JSON, a Table 2 style markdown table and plotly HTML."""
+"""The system-identification benchmark flow: train and free-simulate a grid of (dataset,
+model, seed), track every run in MLflow, write JSON, a Table 2 style table and plotly HTML.
+
+The grid runs on a Prefect task runner: one job at a time in the flow's process
+(``sequential``) or on Dask (``dask``: a local cluster, or an existing scheduler). Every job
+seeds itself and runs on one torch thread, so the runner does not change the numbers. The
+flow's process records the results (one parent MLflow run, a nested run per job), so
+workers never write to the tracking store.
+"""
 
 from __future__ import annotations
 
 import json
-import time
-from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
-import pyro
-import torch
+import pandas as pd
+from prefect import flow, task
+from prefect.cache_policies import NO_CACHE
+from prefect.task_runners import ThreadPoolTaskRunner
+from rich.progress import Progress
 
 from pipelines.figures import prediction_figure, write_html
-from sysid.data import Dataset
-from sysid.evaluate import check_test_history, metrics, predict_test, training_recordings
-from sysid.models import make_model
+from pipelines.runs import record_training
+from pipelines.tracking import git_commit, use_tracking_store
+from pipelines.training import BenchmarkRow, TrainingResult, train_and_evaluate
+from sysid.data import Dataset, read_dataset, stored_sha256
+
+Runner = Literal["sequential", "dask"]
 
 
-@dataclass(frozen=True)
-class BenchmarkRow:
-    """One trained and evaluated model."""
-
-    dataset: str
-    model: str
-    seed: int
-    rmse: float | None
-    """Free-simulation RMSE on the test data, original units (``None``: diverged)."""
-    nll: float | None
-    """Gaussian negative log predictive density per sample, original units."""
-    coverage95: float | None
-    """Share of test samples inside the 95 % predictive interval."""
-    train_seconds: float
-    predict_seconds: float
-    iterations: int
-    """Optimizer iterations of the training (0 for closed-form fits)."""
-    seconds_per_1000_iterations: float | None
-    failure: str | None = None
-    """Why the free simulation has no metrics (it left the floating-point range)."""
-
-
-def run_one(dataset: Dataset, model_name: str, seed: int, figure_dir: Path | None) -> BenchmarkRow:
-    """Train one model on the training split and evaluate it on the test split.
-
-    Runs on one torch thread: the sums of a multi-threaded kernel change with the thread
-    count, and L-BFGS amplifies the last bits, so one thread keeps results identical
-    whether the grid runs sequentially or in parallel.
-    """
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        return _run_one(dataset, model_name, seed, figure_dir)
-    finally:
-        torch.set_num_threads(threads)
-
-
-def _run_one(dataset: Dataset, model_name: str, seed: int, figure_dir: Path | None) -> BenchmarkRow:
-    pyro.set_rng_seed(seed)  # seeds torch, numpy and random
-    model = make_model(
-        model_name, dataset.protocol.history_u, dataset.protocol.history_y, seed=seed
-    )
-    recordings = training_recordings(dataset)
-    check_test_history(dataset, model.lag)
-    start = time.perf_counter()
-    iterations = len(model.fit(recordings))
-    train_seconds = time.perf_counter() - start
-    start = time.perf_counter()
-    speed = 1000 * train_seconds / iterations if iterations else None
-    try:
-        predictions = predict_test(model, dataset)
-    except FloatingPointError as error:  # an unstable model's free simulation diverged
-        seconds = time.perf_counter() - start
-        return BenchmarkRow(
-            dataset.name, model_name, seed, None, None, None, train_seconds, seconds,
-            iterations, speed, str(error),
-        )  # fmt: skip
-    predict_seconds = time.perf_counter() - start
-    score = metrics(predictions)
-    if figure_dir is not None:
-        outputs = [c.column for c in dataset.outputs]
-        title = f"{dataset.name}: {model_name} free simulation (seed {seed}), RMSE {score.rmse:.4g}"
-        write_html(
-            prediction_figure(title, predictions, outputs),
-            figure_dir / f"{dataset.name}-{model_name}.html",
-        )
-    return BenchmarkRow(
-        dataset.name, model_name, seed, score.rmse, score.nll, score.coverage95,
-        train_seconds, predict_seconds, iterations, speed,
-    )  # fmt: skip
+@task(task_run_name="train-{dataset.name}-{model_name}-seed{seed}", cache_policy=NO_CACHE)
+def train_job(
+    dataset: Dataset, model_name: str, seed: int, options: dict[str, Any] | None
+) -> TrainingResult:
+    """One (dataset, model, seed) job; see :func:`pipelines.training.train_and_evaluate`."""
+    return train_and_evaluate(dataset, model_name, seed, options)
 
 
 def summarize(rows: list[BenchmarkRow]) -> list[dict[str, Any]]:
@@ -142,54 +88,125 @@ def markdown_table(summary: list[dict[str, Any]], metric: str = "rmse") -> str:
     return "\n".join(lines) + "\n"
 
 
+def comparison_html(summary: list[dict[str, Any]], metric: str = "rmse") -> str:
+    """The Table 2 layout as an HTML page: ``mean (std)`` per dataset and model."""
+    cells: dict[str, dict[str, str]] = {}
+    for s in summary:
+        mean, std = s[f"{metric}_mean"], s[f"{metric}_std"]
+        text = f"{mean:.3f} ({std:.3f})" if mean is not None else f"diverged ({s['diverged']})"
+        cells.setdefault(s["dataset"], {})[s["model"]] = text
+    table = pd.DataFrame(cells).T.fillna("n.a.").to_html(border=0)
+    return (
+        f"<html><body><h2>Free-simulation {metric}, mean (std) over seeds</h2>{table}</body></html>"
+    )
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+@flow(name="bench-sysid")
+def bench_sysid(
+    datasets: list[str],
+    models: list[str],
+    seeds: list[int],
+    out_json: str,
+    store: str,
+    options: dict[str, dict[str, Any]] | None = None,
+) -> dict[str, Any]:
+    """Run the grid, record it in MLflow, write ``out_json``, ``<stem>.md``/``.html`` and
+    ``<stem>-figures/*.html`` (the first seed of each pair) beside it.
+
+    Args:
+        datasets: names in the Parquet ``store``.
+        models: names of :data:`sysid.models.MODEL_NAMES`.
+        seeds: one job per seed.
+        out_json: benchmark JSON path.
+        store: Parquet store folder.
+        options: per model name, constructor arguments that replace the benchmark's.
+    """
+    import mlflow
+
+    out = Path(out_json)
+    loaded = [read_dataset(store, name) for name in datasets]
+    digests = {d.name: stored_sha256(store, d.name) for d in loaded}
+    experiment_id = use_tracking_store()
+    commit = git_commit()
+    figure_dir = out.parent / f"{out.stem}-figures"
+    grid = [(d, m, s) for d in loaded for m in models for s in seeds]
+    config = {"datasets": datasets, "models": models, "seeds": seeds, "options": options or {}}
+    rows: list[BenchmarkRow] = []
+    with mlflow.start_run(experiment_id=experiment_id, run_name=f"bench-{out.stem}") as parent:
+        mlflow.log_params({k: json.dumps(v) for k, v in config.items()} | {"git_commit": commit})
+        futures = [train_job.submit(d, m, s, (options or {}).get(m)) for d, m, s in grid]
+        with Progress(transient=True) as progress:
+            bar = progress.add_task("benchmark", total=len(grid))
+            for (dataset, model, seed), future in zip(grid, futures, strict=True):
+                result = future.result()
+                record_training(
+                    result, digests[dataset.name], commit, experiment_id,
+                    parent_run_id=parent.info.run_id,
+                )  # fmt: skip
+                if seed == seeds[0] and result.predictions is not None:
+                    title = (
+                        f"{dataset.name}: {model} free simulation (seed {seed}), "
+                        f"RMSE {result.row.rmse:.4g}"
+                    )
+                    outputs = [c.column for c in dataset.outputs]
+                    figure = prediction_figure(title, result.predictions, outputs)
+                    write_html(figure, figure_dir / f"{dataset.name}-{model}.html")
+                rows.append(result.row)
+                progress.update(bar, advance=1, description=f"{dataset.name} / {model} / {seed}")
+        summary = summarize(rows)
+        result_json = {"rows": [asdict(r) for r in rows], "summary": summary, "config": config}
+        out.parent.mkdir(parents=True, exist_ok=True)
+        _write_atomic(out, json.dumps(result_json, indent=2))
+        _write_atomic(out.with_suffix(".md"), markdown_table(summary))
+        _write_atomic(out.with_suffix(".html"), comparison_html(summary))
+        for path in (out, out.with_suffix(".md"), out.with_suffix(".html")):
+            mlflow.log_artifact(str(path))
+        mean_rmse = [s["rmse_mean"] for s in summary if s["rmse_mean"] is not None]
+        if mean_rmse:
+            mlflow.log_metric("mean_rmse", float(np.mean(mean_rmse)))
+    return result_json
+
+
+def task_runner(
+    runner: Runner, workers: int = 2, dask_address: str | None = None
+) -> ThreadPoolTaskRunner[Any] | Any:
+    """One job at a time in this process, or Dask (local cluster of ``workers`` processes
+    with one thread each, or the scheduler at ``dask_address``)."""
+    if runner == "sequential":
+        return ThreadPoolTaskRunner(max_workers=1)
+    if runner != "dask":
+        raise ValueError(f"unknown runner '{runner}' (known: sequential, dask)")
+    from prefect_dask.task_runners import DaskTaskRunner
+
+    if dask_address:
+        return DaskTaskRunner(address=dask_address)
+    return DaskTaskRunner(
+        cluster_kwargs={
+            "n_workers": workers, "threads_per_worker": 1, "processes": True,
+            "dashboard_address": None,
+        }
+    )  # fmt: skip
+
+
 def run_benchmark(
-    datasets: list[Dataset],
+    datasets: list[str],
     models: list[str],
     seeds: list[int],
     out_json: Path,
+    store: Path,
     *,
-    workers: int = 1,
-    progress: Callable[[str], None] | None = None,
+    runner: Runner = "sequential",
+    workers: int = 2,
+    dask_address: str | None = None,
+    options: dict[str, dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
-    """Run the grid and write ``out_json``, ``<stem>.md`` and ``<stem>-figures/*.html`` beside it.
-
-    Figures show the first seed of each (dataset, model). With ``workers > 1`` the runs go to
-    a process pool, one torch thread each; every run seeds itself, so results do not depend
-    on the number of workers.
-    """
-    figure_dir = out_json.parent / f"{out_json.stem}-figures"
-    jobs = [
-        (dataset, model, seed, figure_dir if seed == seeds[0] else None)
-        for dataset in datasets
-        for model in models
-        for seed in seeds
-    ]
-    rows: list[BenchmarkRow] = []
-    if workers <= 1:
-        for job in jobs:
-            if progress is not None:
-                progress(f"{job[0].name} / {job[1]} / seed {job[2]} ({len(rows) + 1}/{len(jobs)})")
-            rows.append(run_one(*job))
-    else:
-        with ProcessPoolExecutor(workers) as pool:
-            futures = [pool.submit(run_one, *job) for job in jobs]
-            for done, future in enumerate(as_completed(futures), start=1):
-                if progress is not None:
-                    progress(f"{done}/{len(jobs)} runs done")
-                future.result()
-            rows = [f.result() for f in futures]
-    summary = summarize(rows)
-    result = {
-        "rows": [asdict(r) for r in rows],
-        "summary": summary,
-        "config": {"datasets": [d.name for d in datasets], "models": models, "seeds": seeds},
-    }
-    out_json.parent.mkdir(parents=True, exist_ok=True)
-    for path, text in (
-        (out_json, json.dumps(result, indent=2)),
-        (out_json.with_suffix(".md"), markdown_table(summary)),
-    ):
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(text)
-        tmp.replace(path)
+    """:func:`bench_sysid` on the chosen task runner."""
+    configured = bench_sysid.with_options(task_runner=task_runner(runner, workers, dask_address))
+    result: dict[str, Any] = configured(datasets, models, seeds, str(out_json), str(store), options)
     return result

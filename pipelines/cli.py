@@ -203,6 +203,35 @@ def parse_seeds(text: str) -> list[int]:
         raise typer.BadParameter(f"'{text}' is not a count or a comma-separated list") from error
 
 
+def _ensure_datasets(names: list[str], store: Path) -> None:
+    """Ingest catalog datasets missing from the store; fail on names neither knows."""
+    catalog = load_catalog(CATALOG)
+    if missing := [n for n in names if n not in list_datasets(store)]:
+        if unknown := [n for n in missing if n not in catalog]:
+            raise DataError(
+                CATALOG,
+                f"no datasets {unknown} in the store {store} or the catalog "
+                f"(catalog: {', '.join(catalog)})",
+            )
+        run_ingest({n: catalog[n] for n in missing}, store)
+
+
+def _check_models(names: list[str]) -> None:
+    from sysid.models import MODEL_NAMES
+
+    if unknown := [m for m in names if m not in MODEL_NAMES]:
+        raise typer.BadParameter(f"unknown models {unknown} (known: {', '.join(MODEL_NAMES)})")
+
+
+def _check_tracking() -> None:
+    from pipelines.tracking import TrackingError, check_tracking_store, tracking_uri
+
+    try:
+        check_tracking_store(tracking_uri())
+    except TrackingError as error:
+        _fail(error)
+
+
 @bench_app.command("sysid")
 def bench_sysid(
     datasets: Annotated[
@@ -215,50 +244,168 @@ def bench_sysid(
     json_path: Annotated[Path, typer.Option("--json", help="Output JSON file.")] = Path(
         "bench/sysid.json"
     ),
-    workers: Annotated[int, typer.Option(help="Parallel processes (one torch thread each).")] = 1,
+    runner: Annotated[
+        str, typer.Option(help="sequential (this process) or dask (prefect-dask).")
+    ] = "sequential",
+    workers: Annotated[int, typer.Option(help="Workers of the local Dask cluster.")] = 2,
+    dask_address: Annotated[
+        str | None, typer.Option(help="Scheduler of an existing Dask cluster (tcp://...).")
+    ] = None,
     store: StoreOption = DEFAULT_STORE,
 ) -> None:
-    """Train and free-simulate models over datasets and seeds; write JSON, markdown and HTML."""
-    from pipelines.bench_sysid import markdown_table, run_benchmark
-    from sysid.data import read_dataset
-    from sysid.models import MODEL_NAMES
-
+    """Train and free-simulate models over datasets and seeds; track them in MLflow, write
+    JSON, markdown and HTML."""
     names = [n for part in _split_list(datasets) for n in DATASET_GROUPS.get(part, [part])]
     model_names = _split_list(models)
-    if unknown := [m for m in model_names if m not in MODEL_NAMES]:
-        raise typer.BadParameter(f"unknown models {unknown} (known: {', '.join(MODEL_NAMES)})")
+    _check_models(model_names)
+    if runner not in ("sequential", "dask"):
+        raise typer.BadParameter(f"unknown runner '{runner}' (known: sequential, dask)")
     seed_list = parse_seeds(seeds)
+    _check_tracking()
     try:
-        catalog = load_catalog(CATALOG)
-        if missing := [n for n in names if n not in list_datasets(store)]:
-            if unknown_names := [n for n in missing if n not in catalog]:
-                raise DataError(CATALOG, f"no datasets {unknown_names} in the store or catalog")
-            run_ingest({n: catalog[n] for n in missing}, store)
-        loaded = [read_dataset(store, n) for n in names]
+        _ensure_datasets(names, store)
     except DataError as error:
         _fail(error)
-    with console.status("benchmark") as status:
-        result = run_benchmark(
-            loaded,
-            model_names,
-            seed_list,
-            json_path,
-            workers=workers,
-            progress=lambda text: status.update(f"benchmark: {text}"),
-        )
+    apply_prefect_defaults()
+    from pipelines.bench_sysid import markdown_table, run_benchmark
+
+    result = run_benchmark(
+        names,
+        model_names,
+        seed_list,
+        json_path,
+        store,
+        runner=runner,  # type: ignore[arg-type]
+        workers=workers,
+        dask_address=dask_address,
+    )
     console.print(markdown_table(result["summary"]), soft_wrap=True, markup=False)
-    console.print(f"wrote {json_path}, {json_path.with_suffix('.md')} and figures", soft_wrap=True)
+    console.print(
+        f"wrote {json_path}, {json_path.with_suffix('.md')}, .html and figures; "
+        "runs in MLflow (`deft ui`)",
+        soft_wrap=True,
+    )
+
+
+models_app = typer.Typer(help="Dynamics models in the MLflow registry.", no_args_is_help=True)
+app.add_typer(models_app, name="models")
+
+DEMO_DATASETS = ["actuator", "dryer"]
+# a small budget: the demo shows every model family, the benchmark measures them
+DEMO_OPTIONS: dict[str, dict[str, Any]] = {"msgp": {"num_steps": 10}, "prssm": {"num_steps": 50}}
+
+
+@models_app.command("list")
+def models_list() -> None:
+    """Registered models with their champion version and its test RMSE."""
+    _check_tracking()
+    from pipelines.registry import champions
+    from pipelines.tracking import use_tracking_store
+
+    use_tracking_store()
+    found = champions()
+    if not found:
+        console.print("no champions registered yet; run `deft demo` or `deft bench sysid`")
+    for name, version, rmse in found:
+        console.print(f"{name}: champion v{version}, test RMSE {rmse:.6g}", highlight=False)
+
+
+@models_app.command("verify")
+def models_verify(
+    names: Annotated[list[str] | None, typer.Argument(help="Registered models (all).")] = None,
+    store: StoreOption = DEFAULT_STORE,
+    rtol: Annotated[float, typer.Option(help="Allowed relative RMSE difference.")] = 1e-6,
+) -> None:
+    """Load champions through MLflow, predict their test data, compare with the logged RMSE."""
+    _check_tracking()
+    from pipelines.registry import champions, verify_champion
+    from pipelines.tracking import use_tracking_store
+
+    use_tracking_store()
+    failed = False
+    for name in names or [n for n, _, _ in champions()]:
+        check = verify_champion(name, store)
+        ok = check.relative_error <= rtol
+        failed |= not ok
+        console.print(
+            f"{'ok' if ok else 'MISMATCH'} {name} v{check.version}: logged RMSE "
+            f"{check.logged_rmse:.10g}, reloaded {check.reproduced_rmse:.10g} "
+            f"(relative difference {check.relative_error:.1e})",
+            highlight=False,
+        )
+    if failed:
+        raise typer.Exit(1)
+
+
+@app.command("ui")
+def ui(
+    port: Annotated[int, typer.Option(help="Port on 127.0.0.1.")] = 5000,
+) -> None:
+    """The MLflow UI on the configured tracking store (embedded SQLite by default)."""
+    import subprocess
+    import sys
+
+    from pipelines.tracking import artifact_root, tracking_uri
+
+    _check_tracking()
+    uri = tracking_uri()
+    command = [
+        sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri,
+        "--default-artifact-root", artifact_root(), "--host", "127.0.0.1", "--port", str(port),
+    ]  # fmt: skip
+    console.print(f"MLflow UI on http://127.0.0.1:{port} ({uri}); Ctrl-C stops it")
+    try:
+        raise typer.Exit(subprocess.call(command))
+    except KeyboardInterrupt:
+        raise typer.Exit(0) from None
 
 
 @app.command("demo")
-def demo(store: StoreOption = DEFAULT_STORE) -> None:
-    """The main job on embedded defaults: ingest the whole catalog, print a summary."""
+def demo(
+    store: StoreOption = DEFAULT_STORE,
+    out: Annotated[Path, typer.Option(help="Folder of the report and benchmark files.")] = Path(
+        "build/demo"
+    ),
+) -> None:
+    """The main job on embedded defaults: ingest the catalog, train every model family on
+    two datasets with a small budget, register them in MLflow and write a report."""
+    import subprocess
+    import sys
+
+    from sysid.models import MODEL_NAMES
+
+    _check_tracking()
     try:
         entries = load_catalog(CATALOG)
     except DataError as error:
         _fail(error)
     run_ingest(entries, store)
     datasets_list(store)
+    apply_prefect_defaults()
+    from pipelines.bench_sysid import markdown_table, run_benchmark
+    from pipelines.registry import champions
+    from pipelines.report import write_report
+
+    out_json = out / "demo.json"
+    console.print(f"training {', '.join(MODEL_NAMES)} on {', '.join(DEMO_DATASETS)} (seed 1)")
+    result = run_benchmark(
+        DEMO_DATASETS, list(MODEL_NAMES), [1], out_json, store, options=DEMO_OPTIONS
+    )
+    console.print(markdown_table(result["summary"]), soft_wrap=True, markup=False)
+    # a fresh process proves the registered models load without this process' state
+    verify = subprocess.run(
+        [sys.executable, "-m", "pipelines.cli", "models", "verify", "--store", str(store)],
+        capture_output=True,
+        text=True,
+    )
+    checks = verify.stdout.strip().splitlines()
+    for line in checks:
+        console.print(line, highlight=False, markup=False)
+    if verify.returncode != 0:
+        errors.print(verify.stderr, markup=False)
+        _fail(RuntimeError("a registered champion did not reproduce its logged RMSE"))
+    report = write_report(out / "report.html", result, out / "demo-figures", champions(), checks)
+    console.print(f"report: {report.absolute()}", soft_wrap=True, highlight=False)
 
 
 def main() -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pandas as pd
 import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
@@ -54,3 +55,19 @@ def write_html(figure: go.Figure, path: Path) -> Path:
     figure.write_html(tmp, include_plotlyjs="directory", full_html=True)
     tmp.replace(path)
     return path
+
+
+def learning_curve_figure(title: str, curve: pd.DataFrame) -> go.Figure:
+    """Each metric a model reported against the optimizer step, one row per metric."""
+    names = [c for c in curve.columns if c != "step"] or ["loss"]
+    figure = make_subplots(rows=len(names), cols=1, shared_xaxes=True, subplot_titles=names)
+    for row, name in enumerate(names, start=1):
+        if name in curve:
+            points = curve[["step", name]].dropna()
+            mode = "lines" if len(points) > 1 else "markers"
+            figure.add_trace(
+                go.Scatter(x=points["step"], y=points[name], mode=mode, name=name), row=row, col=1
+            )
+    figure.update_layout(title=title, height=250 * len(names), template="plotly_white")
+    figure.update_xaxes(title_text="step", row=len(names), col=1)
+    return figure

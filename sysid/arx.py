@@ -46,13 +46,27 @@ class ARX:
         gram = design.T @ design + self.ridge * x.shape[0] * torch.eye(
             design.shape[1], dtype=x.dtype
         )
-        self.weights = torch.linalg.solve(gram, design.T @ y)
+        solution = torch.linalg.solve(gram, design.T @ y)
+        # row-major strides, as a reloaded model has: the matmul then sums in the same order
+        self.weights = solution.new_empty(solution.shape).copy_(solution)
         residual = y - design @ self.weights
         self.noise = residual.pow(2).mean(0).clamp_min(1e-12)
         loss = float(self.noise.mean())
         if callback is not None:
             callback(0, {"loss": loss})
         return [loss]
+
+    def state_tensors(self) -> dict[str, Tensor]:
+        """What a trained model is: the weights ``(D + 1, Dy)`` and noise variances ``(Dy,)``."""
+        if self.weights is None or self.noise is None:
+            raise RuntimeError("ARX.state_tensors before fit")
+        return {"weights": self.weights, "noise": self.noise}
+
+    def load_state_tensors(
+        self, tensors: dict[str, Tensor], input_dim: int, output_dim: int
+    ) -> None:
+        """Restore :meth:`state_tensors` (the dimensions follow from the shapes)."""
+        self.weights, self.noise = tensors["weights"], tensors["noise"]
 
     def simulate(self, u: Tensor, y_init: Tensor) -> Predictive:
         """Free simulation over ``u`` ``(T, Du)`` from ``y_init`` ``(L, Dy)``; exact Gaussian."""

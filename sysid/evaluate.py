@@ -100,17 +100,31 @@ def predict_test(model: Simulator, dataset: Dataset) -> list[ExperimentPredictio
     predictions = []
     for e in dataset.split("test"):
         _require_history(dataset, e, model.lag)
-        u, y = normalized(e, norm)
-        with torch.no_grad():
-            pred = model.simulate(u, y[: model.lag])
-        mean, var = pred.mean.numpy(), pred.var.numpy()
-        if not (np.isfinite(mean).all() and np.isfinite(var).all() and (var >= 0).all()):
-            raise FloatingPointError(
-                f"dataset '{dataset.name}': non-finite prediction on '{e.name}'"
-            )
-        mean, std = mean * norm.y_std + norm.y_mean, np.sqrt(var) * norm.y_std
+        try:
+            mean, std = simulate_in_units(model, norm, e.u, e.y[: model.lag])
+        except FloatingPointError as error:
+            raise FloatingPointError(f"dataset '{dataset.name}', '{e.name}': {error}") from None
         predictions.append(ExperimentPrediction(e.name, e.t, e.y, mean, std, model.lag))
     return predictions
+
+
+def simulate_in_units(
+    model: Simulator, norm: Normalization, u: NDArray[np.float64], y_init: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Free simulation in original units: ``u (T, Du)``, ``y_init (L, Dy)`` -> mean, std
+    ``(T, Dy)``.
+
+    Raises:
+        FloatingPointError: when the simulation leaves the floating-point range.
+    """
+    u_norm = torch.as_tensor((u - norm.u_mean) / norm.u_std, dtype=torch.float64)
+    y_norm = torch.as_tensor((y_init - norm.y_mean) / norm.y_std, dtype=torch.float64)
+    with torch.no_grad():
+        pred = model.simulate(u_norm, y_norm)
+    mean, var = pred.mean.numpy(), pred.var.numpy()
+    if not (np.isfinite(mean).all() and np.isfinite(var).all() and (var >= 0).all()):
+        raise FloatingPointError("non-finite prediction")
+    return mean * norm.y_std + norm.y_mean, np.sqrt(var) * norm.y_std
 
 
 def metrics(predictions: list[ExperimentPrediction]) -> Metrics:

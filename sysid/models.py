@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
-from typing import Protocol
+import inspect
+from collections.abc import Mapping
+from typing import Any, Protocol
+
+from torch import Tensor
 
 from sysid.arx import ARX
 from sysid.evaluate import Simulator
@@ -14,30 +18,97 @@ from sysid.simulate import Recording
 
 
 class SysidModel(Simulator, Protocol):
-    """A model trained on normalized recordings and simulated freely."""
+    """A model trained on normalized recordings, simulated freely, saved as named tensors."""
 
     def fit(
         self, recordings: list[Recording], *, callback: Callback | None = None
     ) -> list[float]: ...
 
+    def state_tensors(self) -> dict[str, Tensor]: ...
 
-MODEL_NAMES = ("arx", "gp-narx", "msgp", "prssm")
+    def load_state_tensors(
+        self, tensors: dict[str, Tensor], input_dim: int, output_dim: int
+    ) -> None: ...
 
 
-def make_model(name: str, history_u: int, history_y: int, *, seed: int) -> SysidModel:
-    """A fresh model with the default configuration.
+MODEL_CLASSES: dict[str, type[ARX | GPNARX | MSGP | PRSSM]] = {
+    "arx": ARX,
+    "gp-narx": GPNARX,
+    "msgp": MSGP,
+    "prssm": PRSSM,
+}
+MODEL_NAMES = tuple(MODEL_CLASSES)
+
+# The benchmark's choices where they differ from the class defaults. PR-SSM: Tables 5 and 6;
+# Dx and T_sub (the problem-specific two) follow from the data.
+BENCHMARK_DEFAULTS: dict[str, dict[str, Any]] = {
+    "arx": {},
+    "gp-narx": {"num_inducing": 100, "num_steps": 300},
+    "msgp": {"num_inducing": 100, "num_steps": 50, "lr": 0.01},
+    "prssm": {"latent_dim": None, "subtrajectory_length": None},
+}
+
+
+def _check_name(name: str) -> None:
+    if name not in MODEL_CLASSES:
+        raise ValueError(f"unknown model '{name}' (known: {', '.join(MODEL_NAMES)})")
+
+
+def _keyword_arguments(
+    name: str, history_u: int, history_y: int, seed: int, options: Mapping[str, Any] | None
+) -> dict[str, Any]:
+    _check_name(name)
+    parameters = inspect.signature(MODEL_CLASSES[name]).parameters
+    if unknown := sorted(set(options or {}) - set(parameters)):
+        raise ValueError(f"model '{name}' has no options {unknown} (options: {list(parameters)})")
+    arguments = {**BENCHMARK_DEFAULTS[name], **(options or {})}
+    if "seed" in parameters:
+        arguments["seed"] = seed
+    if name == "prssm":  # the recognition window is the protocol's history
+        arguments["window"] = max(history_u, history_y)
+    else:
+        arguments["history_u"], arguments["history_y"] = history_u, history_y
+    return arguments
+
+
+def model_configuration(
+    name: str,
+    history_u: int,
+    history_y: int,
+    *,
+    seed: int,
+    options: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Every constructor argument of the model :func:`make_model` builds, defaults included."""
+    arguments = _keyword_arguments(name, history_u, history_y, seed, options)
+    parameters = inspect.signature(MODEL_CLASSES[name]).parameters
+    return {
+        key: arguments.get(key, parameter.default)
+        for key, parameter in parameters.items()
+        if key in arguments or parameter.default is not inspect.Parameter.empty
+    }
+
+
+def make_model(
+    name: str,
+    history_u: int,
+    history_y: int,
+    *,
+    seed: int,
+    options: Mapping[str, Any] | None = None,
+) -> SysidModel:
+    """A fresh model with the benchmark configuration, changed by ``options``.
+
+    Args:
+        name: one of :data:`MODEL_NAMES`.
+        history_u: ``L_u`` of the dataset protocol.
+        history_y: ``L_y`` of the dataset protocol.
+        seed: seeds the model (ignored by ARX).
+        options: constructor arguments that replace the benchmark's, e.g. ``num_steps``.
 
     Raises:
-        ValueError: for an unknown model name.
+        ValueError: for an unknown model name or option.
     """
-    if name == "arx":
-        return ARX(history_u, history_y)
-    if name == "gp-narx":
-        return GPNARX(history_u, history_y, num_inducing=100, num_steps=300, seed=seed)
-    if name == "msgp":
-        return MSGP(history_u, history_y, num_inducing=100, num_steps=50, lr=0.01, seed=seed)
-    if name == "prssm":
-        # Tables 5 and 6; Dx and T_sub (the problem-specific two) follow from the data
-        window = max(history_u, history_y)
-        return PRSSM(window, latent_dim=None, subtrajectory_length=None, seed=seed)
-    raise ValueError(f"unknown model '{name}' (known: {', '.join(MODEL_NAMES)})")
+    arguments = _keyword_arguments(name, history_u, history_y, seed, options)
+    model: SysidModel = MODEL_CLASSES[name](**arguments)
+    return model

@@ -109,19 +109,46 @@ class MSGP(PyroModule):
         post = narx.posterior
         if post is None:
             raise RuntimeError("GP-NARX initialization produced no posterior")
-        dim, out = post.lengthscale.shape[1], post.lengthscale.shape[0]
-        self.kernel = SquaredExponential(dim, out)
-        self.kernel.lengthscale = post.lengthscale.clone()
-        self.kernel.variance = post.variance.clone()
         with torch.no_grad():
             mean_at_inducing, _ = post.predict(post.inducing)
+        half = post.noise / 2
+        self._set_state(
+            inducing=post.inducing,
+            targets=mean_at_inducing,
+            process_noise=half,
+            obs_noise=half,
+            lengthscale=post.lengthscale,
+            variance=post.variance,
+        )
+
+    def _set_state(self, **tensors: Tensor) -> None:
+        """The parameters, shapes as the class attributes, kernel ``(E, D)`` and ``(E,)``."""
+        out, dim = tensors["lengthscale"].shape
+        self.kernel = SquaredExponential(dim, out)
+        self.kernel.lengthscale = tensors["lengthscale"].clone()
+        self.kernel.variance = tensors["variance"].clone()
         # fixed at the GP-NARX's: appendix B.1.1 (v) optimizes hyperparameters and targets
         # only; moving the P x D inputs as well overfits the training trajectories
-        self.register_buffer("inducing", post.inducing.clone())
-        self.targets = PyroParam(mean_at_inducing.clone())  # type: ignore[assignment]
-        half = (post.noise / 2).clone()
-        self.process_noise = PyroParam(half, constraints.positive)  # type: ignore[assignment]
-        self.obs_noise = PyroParam(half.clone(), constraints.positive)  # type: ignore[assignment]
+        self.register_buffer("inducing", tensors["inducing"].clone())
+        self.targets = PyroParam(tensors["targets"].clone())  # type: ignore[assignment]
+        for name in ("process_noise", "obs_noise"):
+            setattr(self, name, PyroParam(tensors[name].clone(), constraints.positive))
+
+    def state_tensors(self) -> dict[str, Tensor]:
+        """What a trained model is: pseudo data, noises and kernel hyperparameters."""
+        if self.kernel is None:
+            raise RuntimeError("MSGP.state_tensors before fit")
+        names = ("inducing", "targets", "process_noise", "obs_noise")
+        state = {name: getattr(self, name).detach() for name in names}
+        state["lengthscale"] = self.kernel.lengthscale.detach()
+        state["variance"] = self.kernel.variance.detach()
+        return state
+
+    def load_state_tensors(
+        self, tensors: dict[str, Tensor], input_dim: int, output_dim: int
+    ) -> None:
+        """Restore :meth:`state_tensors` (the dimensions follow from the shapes)."""
+        self._set_state(**tensors)
 
     def _gram(self) -> Tensor:
         if self.kernel is None:

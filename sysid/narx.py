@@ -103,6 +103,18 @@ class GPNARX:
             self.posterior = _detached(self.gp.posterior(x, y))
         return losses
 
+    def state_tensors(self) -> dict[str, Tensor]:
+        """What a trained model is: the fields of its :class:`GPPosterior`."""
+        if self.posterior is None:
+            raise RuntimeError("GPNARX.state_tensors before fit")
+        return {k: getattr(self.posterior, k) for k in GPPosterior.__dataclass_fields__}
+
+    def load_state_tensors(
+        self, tensors: dict[str, Tensor], input_dim: int, output_dim: int
+    ) -> None:
+        """Restore :meth:`state_tensors` (the dimensions follow from the shapes)."""
+        self.posterior = GPPosterior(**{k: tensors[k] for k in GPPosterior.__dataclass_fields__})
+
     def simulate(
         self, u: Tensor, y_init: Tensor, *, propagation: str = "moment-matching"
     ) -> Predictive:

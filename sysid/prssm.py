@@ -396,6 +396,25 @@ class PRSSM:
         self.model = TransitionModel(dims, kernel=self.kernel, generator=generator)
         self.guide = VariationalPosterior(dims, self.window, generator=generator)
 
+    def state_tensors(self) -> dict[str, Tensor]:
+        """What a trained model is: the state dicts of model and guide, prefixed."""
+        model, guide = self._parts()
+        return {f"{prefix}.{key}": value.detach()
+                for prefix, part in (("model", model), ("guide", guide))
+                for key, value in part.state_dict().items()}  # fmt: skip
+
+    def load_state_tensors(
+        self, tensors: dict[str, Tensor], input_dim: int, output_dim: int
+    ) -> None:
+        """Restore :meth:`state_tensors` into a model built for ``Du``, ``Dy``."""
+        self.build(input_dim, output_dim)
+        model, guide = self._parts()
+        for prefix, part in (("model", model), ("guide", guide)):
+            start = len(prefix) + 1
+            part.load_state_dict(
+                {k[start:]: v for k, v in tensors.items() if k.startswith(f"{prefix}.")}
+            )
+
     def _parts(self) -> tuple[TransitionModel, VariationalPosterior]:
         if self.model is None or self.guide is None:
             raise RuntimeError("PR-SSM used before build/fit")

@@ -3,12 +3,22 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from sysid.data import Channel, Dataset, Experiment, Protocol, Provenance
+from sysid.data import (
+    Channel,
+    Dataset,
+    Experiment,
+    Protocol,
+    Provenance,
+    build_dataset,
+    load_catalog,
+    write_dataset,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 RAW = REPO / "datasets" / "raw"
@@ -22,6 +32,14 @@ def snapshot(root: Path) -> dict[str, bytes]:
     return {
         str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
     }
+
+
+def store_with(store: Path, *names: str) -> Path:
+    """A Parquet store holding the named catalog datasets."""
+    catalog = load_catalog(CATALOG)
+    for name in names:
+        write_dataset(build_dataset(name, catalog[name], RAW), store)
+    return store
 
 
 def make_experiment(
@@ -50,6 +68,22 @@ def small_dataset() -> Dataset:
         description="a made-up dataset",
         info={"note": "test"},
     )
+
+
+@pytest.fixture(scope="session", autouse=True)
+def tracking_store(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """One SQLite MLflow store for the session: tests never write to mlflow/ in the repo."""
+    root = tmp_path_factory.mktemp("mlflow")
+    uri = f"sqlite:///{root / 'mlflow.db'}"
+    saved = {k: os.environ.get(k) for k in ("MLFLOW_TRACKING_URI", "DEFT_MLFLOW_ARTIFACTS")}
+    os.environ["MLFLOW_TRACKING_URI"] = uri
+    os.environ["DEFT_MLFLOW_ARTIFACTS"] = str(root / "artifacts")
+    yield uri
+    for key, value in saved.items():
+        if value is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = value
 
 
 @pytest.fixture(autouse=True)

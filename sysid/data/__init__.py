@@ -6,7 +6,13 @@ Shapes: time ``t`` ``(T,)``, inputs ``u`` ``(T, Du)``, outputs ``y`` ``(T, Dy)``
 from sysid.data.catalog import build_dataset, load_catalog
 from sysid.data.errors import DataError
 from sysid.data.experiment import Channel, Dataset, Experiment, Normalization, Protocol, Provenance
-from sysid.data.store import WriteResult, list_datasets, read_dataset, write_dataset
+from sysid.data.store import (
+    WriteResult,
+    list_datasets,
+    read_dataset,
+    stored_sha256,
+    write_dataset,
+)
 
 __all__ = [
     "Channel",
@@ -21,5 +27,6 @@ __all__ = [
     "list_datasets",
     "load_catalog",
     "read_dataset",
+    "stored_sha256",
     "write_dataset",
 ]

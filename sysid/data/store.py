@@ -197,6 +197,20 @@ def write_dataset(dataset: Dataset, store: str | Path) -> WriteResult:
     return WriteResult("written", rows, _digest(files))
 
 
+def stored_sha256(store: str | Path, name: str) -> str:
+    """The content digest of a stored dataset, as :func:`write_dataset` reported it.
+
+    Raises:
+        DataError: when the dataset is not in the store.
+    """
+    folder = dataset_dir(Path(store), name)
+    try:
+        files = {split: (folder / f"split={split}" / PART_FILE).read_bytes() for split in SPLITS}
+    except OSError as error:
+        raise DataError(folder, f"no dataset '{name}' in store {store}: {error}") from error
+    return _digest(files)
+
+
 def list_datasets(store: str | Path) -> list[str]:
     """Names of the datasets in the store, sorted."""
     root = Path(store)

@@ -9,18 +9,19 @@ from pathlib import Path
 import pytest
 import typer
 
-from pipelines.bench_sysid import markdown_table, run_benchmark, run_one
+from pipelines.bench_sysid import markdown_table, run_benchmark
 from pipelines.cli import parse_seeds
-from sysid.data import Dataset, Protocol, build_dataset, load_catalog
-from sysid.models import SysidModel
+from pipelines.training import train_and_evaluate
+from sysid.data import Dataset, Protocol
+from sysid.models import model_configuration
 from sysid.prssm import PRSSM
-from tests.conftest import CATALOG, RAW
+from tests.conftest import store_with
 
 
 def test_benchmark_outputs(tmp_path: Path) -> None:
-    dataset = build_dataset("synthetic3", load_catalog(CATALOG)["synthetic3"], RAW)
+    store = store_with(tmp_path / "store", "synthetic3")
     out = tmp_path / "bench.json"
-    result = run_benchmark([dataset], ["arx", "gp-narx"], [1, 2], out)
+    result = run_benchmark(["synthetic3"], ["arx", "gp-narx"], [1, 2], out, store)
     saved = json.loads(out.read_text())
     assert saved == json.loads(json.dumps(result))
     assert len(saved["rows"]) == 4
@@ -47,21 +48,40 @@ def test_benchmark_outputs(tmp_path: Path) -> None:
     assert table.splitlines()[0] == "| dataset | arx | gp-narx |" and "**" in table
     assert (tmp_path / "bench-figures" / "synthetic3-gp-narx.html").stat().st_size > 1000
     assert (tmp_path / "bench-figures" / "plotly.min.js").exists()
+    assert "<table" in out.with_suffix(".html").read_text()
 
 
-def test_prssm_rows_report_iteration_speed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import pipelines.bench_sysid as bench
-    from sysid.models import make_model
+def test_benchmark_is_tracked_as_parent_and_nested_runs(tmp_path: Path) -> None:
+    import mlflow
 
-    def short(name: str, history_u: int, history_y: int, *, seed: int) -> SysidModel:
-        model = make_model(name, history_u, history_y, seed=seed)
-        assert isinstance(model, PRSSM) and model.num_steps == 150  # the default budget
-        model.num_steps, model.num_samples = 20, 10
-        return model
+    store = store_with(tmp_path / "store", "synthetic2")
+    out = tmp_path / "tracked.json"
+    result = run_benchmark(["synthetic2"], ["arx", "gp-narx"], [1], out, store)
+    parent = mlflow.search_runs(
+        filter_string="attributes.run_name = 'bench-tracked'", search_all_experiments=True
+    )
+    assert len(parent) == 1
+    parent_id = parent.run_id[0]
+    children = mlflow.search_runs(
+        filter_string=f"tags.mlflow.parentRunId = '{parent_id}'", search_all_experiments=True
+    )
+    assert sorted(children["tags.model"]) == ["arx", "gp-narx"]
+    by_model = {r["model"]: r for r in result["rows"]}
+    for _, child in children.iterrows():
+        assert child["metrics.rmse"] == by_model[child["tags.model"]]["rmse"]
+        assert child["params.dataset"] == "synthetic2" and len(child["params.dataset_sha256"]) == 64
+    artifacts = {a.path for a in mlflow.MlflowClient().list_artifacts(parent_id)}
+    assert {"tracked.json", "tracked.md", "tracked.html"} <= artifacts
 
-    monkeypatch.setattr(bench, "make_model", short)
-    dataset = build_dataset("synthetic3", load_catalog(CATALOG)["synthetic3"], RAW)
-    (row,) = run_benchmark([dataset], ["prssm"], [1], tmp_path / "b.json")["rows"]
+
+def test_prssm_rows_report_iteration_speed(tmp_path: Path) -> None:
+    assert model_configuration("prssm", 2, 2, seed=1)["num_steps"] == 150  # the default budget
+    store = store_with(tmp_path / "store", "synthetic3")
+    options = {"prssm": {"num_steps": 20, "num_samples": 10}}
+    result = run_benchmark(
+        ["synthetic3"], ["prssm"], [1], tmp_path / "b.json", store, options=options
+    )
+    (row,) = result["rows"]
     assert row["iterations"] == 20
     assert row["seconds_per_1000_iterations"] == pytest.approx(50 * row["train_seconds"])
     assert math.isfinite(row["rmse"]) and math.isfinite(row["nll"])
@@ -76,13 +96,13 @@ def test_history_longer_than_a_test_experiment_fails_before_training(
     monkeypatch.setattr(PRSSM, "fit", never)
     short = Dataset("short", small_dataset.experiments, Protocol(history_u=12, history_y=1))
     with pytest.raises(ValueError, match="'short': test experiment 'test' has 10 samples"):
-        run_one(short, "prssm", 1, None)
+        train_and_evaluate(short, "prssm", 1)
 
 
 def test_a_diverging_free_simulation_is_a_row_not_a_crash(tmp_path: Path) -> None:
     """ARX identified on SARCOS is unstable: its free simulation overflows."""
-    dataset = build_dataset("sarcos", load_catalog(CATALOG)["sarcos"], RAW)
-    result = run_benchmark([dataset], ["arx"], [1], tmp_path / "b.json")
+    store = store_with(tmp_path / "store", "sarcos")
+    result = run_benchmark(["sarcos"], ["arx"], [1], tmp_path / "b.json", store)
     (row,) = result["rows"]
     assert row["rmse"] is None and "non-finite prediction" in row["failure"]
     (summary,) = result["summary"]
@@ -105,11 +125,14 @@ def test_seed_shorthands() -> None:
         parse_seeds("many")
 
 
-def test_parallel_workers_give_the_sequential_numbers(tmp_path: Path) -> None:
-    dataset = build_dataset("synthetic2", load_catalog(CATALOG)["synthetic2"], RAW)
-    one = run_benchmark([dataset], ["gp-narx"], [1, 2], tmp_path / "one.json")
-    two = run_benchmark([dataset], ["gp-narx"], [1, 2], tmp_path / "two.json", workers=2)
+def test_dask_gives_the_sequential_numbers(tmp_path: Path) -> None:
+    store = store_with(tmp_path / "store", "synthetic2")
+    one = run_benchmark(["synthetic2"], ["gp-narx"], [1, 2], tmp_path / "one.json", store)
+    two = run_benchmark(
+        ["synthetic2"], ["gp-narx"], [1, 2], tmp_path / "two.json", store, runner="dask"
+    )
     assert [r["rmse"] for r in one["rows"]] == [r["rmse"] for r in two["rows"]]
+    assert [r["nll"] for r in one["rows"]] == [r["nll"] for r in two["rows"]]
 
 
 def test_cli_runs_the_benchmark(tmp_path: Path) -> None:

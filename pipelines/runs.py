@@ -1,0 +1,123 @@
+"""What every training run records in MLflow, with the same names for every model family.
+
+- params: every constructor argument, ``dataset``, ``dataset_sha256``, ``seed``,
+  ``git_commit`` (also as tags, with ``model``);
+- step metrics: the model's callback metrics as ``curve/<name>`` (``curve/loss`` for all);
+- metrics: ``rmse``, ``nll``, ``coverage95`` (test data, original units),
+  ``train_seconds``, ``predict_seconds``, ``iterations``; a diverged free simulation has
+  none and a ``failure`` tag instead;
+- artifacts: ``prediction.html`` (plotly), ``predictions.parquet``,
+  ``learning_curve.parquet`` and ``learning_curve.html``, the pyfunc ``model``.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+
+from pipelines.figures import learning_curve_figure, prediction_figure
+from pipelines.registry import log_pyfunc, register, registered_name
+from pipelines.training import TrainingResult
+from sysid.evaluate import ExperimentPrediction
+from sysid.persistence import save_model
+
+METRIC_BATCH = 1000  # MLflow's log_batch limit
+
+
+@dataclass(frozen=True)
+class RecordedRun:
+    run_id: str
+    registered_model: str
+    version: str
+    champion: bool
+
+
+def predictions_frame(predictions: list[ExperimentPrediction], outputs: list[str]) -> pd.DataFrame:
+    """One row per test sample: experiment, t, measured ``y.*``, ``mean.y.*``, ``std.y.*``."""
+    parts = []
+    for p in predictions:
+        columns = {"experiment": p.experiment, "t": p.t}
+        for k, c in enumerate(outputs):
+            columns |= {c: p.y[:, k], f"mean.{c}": p.mean[:, k], f"std.{c}": p.std[:, k]}
+        parts.append(pd.DataFrame(columns).assign(predicted=lambda f, lag=p.lag: f.index >= lag))
+    return pd.concat(parts, ignore_index=True)
+
+
+def curve_frame(curve: list[tuple[int, dict[str, float]]]) -> pd.DataFrame:
+    """One row per step, one column per reported metric (NaN where a step did not report)."""
+    return pd.DataFrame([{"step": step, **values} for step, values in curve])
+
+
+def record_training(
+    result: TrainingResult,
+    dataset_sha256: str,
+    git_commit: str,
+    experiment_id: str,
+    *,
+    parent_run_id: str | None = None,
+) -> RecordedRun:
+    """Log one training result as a (nested) run and register its model."""
+    import mlflow
+    from mlflow.entities import Metric
+
+    row, spec = result.row, result.spec
+    identity = {
+        "dataset": row.dataset,
+        "dataset_sha256": dataset_sha256,
+        "seed": str(row.seed),
+        "git_commit": git_commit,
+    }
+    with mlflow.start_run(
+        experiment_id=experiment_id,
+        run_name=f"{row.dataset}-{row.model}-seed{row.seed}",
+        parent_run_id=parent_run_id,
+        nested=parent_run_id is not None,
+        tags=identity | {"model": row.model},
+    ) as run:
+        run_id = run.info.run_id
+        mlflow.log_params({k: str(v) for k, v in result.configuration.items()} | identity)
+        now = int(time.time() * 1000)
+        steps = [
+            Metric(f"curve/{key}", float(value), now, step)
+            for step, values in result.curve
+            for key, value in values.items()
+        ]
+        client = mlflow.MlflowClient()
+        for start in range(0, len(steps), METRIC_BATCH):
+            client.log_batch(run_id, metrics=steps[start : start + METRIC_BATCH])
+        scores = {
+            "rmse": row.rmse, "nll": row.nll, "coverage95": row.coverage95,
+            "train_seconds": row.train_seconds, "predict_seconds": row.predict_seconds,
+            "iterations": float(row.iterations),
+        }  # fmt: skip
+        mlflow.log_metrics({k: v for k, v in scores.items() if v is not None})
+        if row.failure is not None:
+            mlflow.set_tag("failure", row.failure)
+        with tempfile.TemporaryDirectory(prefix="deft-run-") as folder:
+            tmp = Path(folder)
+            title = f"{row.dataset}: {row.model} (seed {row.seed})"
+            if result.predictions is not None:
+                figure = prediction_figure(
+                    f"{title} free simulation, RMSE {row.rmse:.4g}",
+                    result.predictions,
+                    spec.outputs,
+                )
+                figure.write_html(tmp / "prediction.html", include_plotlyjs="cdn")
+                frame = predictions_frame(result.predictions, spec.outputs)
+                frame.to_parquet(tmp / "predictions.parquet", index=False)
+            curve = curve_frame(result.curve)
+            curve.to_parquet(tmp / "learning_curve.parquet", index=False)
+            learning_curve_figure(f"{title} learning curve", curve).write_html(
+                tmp / "learning_curve.html", include_plotlyjs="cdn"
+            )
+            mlflow.log_artifacts(str(tmp))
+            model_folder = save_model(result.trained_model(), tmp / "model-files" / "model")
+            model_uri = log_pyfunc(model_folder, spec)
+        name = registered_name(row.dataset, row.model)
+        version, champion = register(model_uri, name, row.rmse, run_id)
+        mlflow.set_tags({"registered_model": name, "registered_version": version})
+    return RecordedRun(run_id, name, version, champion)

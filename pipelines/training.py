@@ -1,0 +1,126 @@
+"""One training job: fit a model on a dataset's training split, free-simulate its test split.
+
+Pure computation (no tracking, no files), so it runs the same in the flow's process, in a
+thread or on a Dask worker; the caller records the result.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import pyro
+import torch
+from torch import Tensor
+
+from sysid.data import Dataset
+from sysid.evaluate import (
+    ExperimentPrediction,
+    check_test_history,
+    metrics,
+    predict_test,
+    training_recordings,
+)
+from sysid.models import model_configuration
+from sysid.persistence import ModelSpec, TrainedModel
+
+
+@dataclass(frozen=True)
+class BenchmarkRow:
+    """One trained and evaluated model."""
+
+    dataset: str
+    model: str
+    seed: int
+    rmse: float | None
+    """Free-simulation RMSE on the test data, original units (``None``: diverged)."""
+    nll: float | None
+    """Gaussian negative log predictive density per sample, original units."""
+    coverage95: float | None
+    """Share of test samples inside the 95 % predictive interval."""
+    train_seconds: float
+    predict_seconds: float
+    iterations: int
+    """Optimizer iterations of the training (0 for closed-form fits)."""
+    seconds_per_1000_iterations: float | None
+    failure: str | None = None
+    """Why the free simulation has no metrics (it left the floating-point range)."""
+
+
+@dataclass
+class TrainingResult:
+    """What a training job produced: metrics, the model and its learning curve."""
+
+    row: BenchmarkRow
+    spec: ModelSpec
+    configuration: dict[str, Any]
+    """Every constructor argument of the model."""
+    state: dict[str, Tensor]
+    """The trained model's ``state_tensors``."""
+    curve: list[tuple[int, dict[str, float]]] = field(default_factory=list)
+    """``(step, metrics)`` as the model's callback reported them."""
+    predictions: list[ExperimentPrediction] | None = None
+    """Test predictions in original units (``None``: diverged)."""
+
+    def trained_model(self) -> TrainedModel:
+        """The model rebuilt from :attr:`state`."""
+        model = self.spec.build()
+        model.load_state_tensors(self.state, len(self.spec.inputs), len(self.spec.outputs))
+        return TrainedModel(self.spec, model)
+
+
+def train_and_evaluate(
+    dataset: Dataset, model_name: str, seed: int, options: dict[str, Any] | None = None
+) -> TrainingResult:
+    """Train one model on the training split and evaluate it on the test split.
+
+    Runs on one torch thread: the sums of a multi-threaded kernel change with the thread
+    count, and L-BFGS amplifies the last bits, so one thread keeps results identical
+    whether the grid runs sequentially, in parallel or on Dask.
+
+    Raises:
+        ValueError: for an unknown model or option, or test experiments shorter than the
+            model's history (before training starts).
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _train_and_evaluate(dataset, model_name, seed, options)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train_and_evaluate(
+    dataset: Dataset, model_name: str, seed: int, options: dict[str, Any] | None
+) -> TrainingResult:
+    pyro.set_rng_seed(seed)  # seeds torch, numpy and random
+    spec = ModelSpec.for_dataset(dataset, model_name, seed, options)
+    protocol = dataset.protocol
+    configuration = model_configuration(
+        model_name, protocol.history_u, protocol.history_y, seed=seed, options=options
+    )
+    model = spec.build()
+    recordings = training_recordings(dataset)
+    check_test_history(dataset, model.lag)
+    curve: list[tuple[int, dict[str, float]]] = []
+    start = time.perf_counter()
+    iterations = len(model.fit(recordings, callback=lambda step, m: curve.append((step, m))))
+    train_seconds = time.perf_counter() - start
+    speed = 1000 * train_seconds / iterations if iterations else None
+    start = time.perf_counter()
+    predictions: list[ExperimentPrediction] | None = None
+    failure = None
+    try:
+        predictions = predict_test(model, dataset)
+    except FloatingPointError as error:  # an unstable model's free simulation diverged
+        failure = str(error)
+    predict_seconds = time.perf_counter() - start
+    score = metrics(predictions) if predictions is not None else None
+    row = BenchmarkRow(
+        dataset.name, model_name, seed,
+        score.rmse if score else None, score.nll if score else None,
+        score.coverage95 if score else None,
+        train_seconds, predict_seconds, iterations, speed, failure,
+    )  # fmt: skip
+    return TrainingResult(row, spec, configuration, model.state_tensors(), curve, predictions)
