@@ -34,13 +34,13 @@ case "${1:-}" in
     -h | --help) usage; exit 0 ;;
 esac
 
-HERE=$(cd -- "$(dirname -- "${BASH_SOURCE[0]}")" && pwd)
-if [[ -x "$HERE/../.venv/bin/mlflow" ]]; then
-    MLFLOW="$HERE/../.venv/bin/mlflow"
+ROOT=$(cd -- "$(dirname -- "${BASH_SOURCE[0]}")/.." && pwd)
+if [[ -x "$ROOT/.venv/bin/mlflow" ]]; then
+    MLFLOW="$ROOT/.venv/bin/mlflow"
 elif command -v mlflow >/dev/null 2>&1; then
     MLFLOW=$(command -v mlflow)
 else
-    die "no MLflow: neither $HERE/../.venv/bin/mlflow (run \`make install\`) nor \`mlflow\` on PATH"
+    die "no MLflow: neither $ROOT/.venv/bin/mlflow (run \`make install\`) nor \`mlflow\` on PATH"
 fi
 # The interpreter MLflow runs in has SQLAlchemy (an MLflow dependency) for the check below.
 PYTHON="$(dirname -- "$MLFLOW")/python"

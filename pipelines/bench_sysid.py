@@ -107,7 +107,8 @@ def _write_atomic(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
-@flow(name="bench-sysid")
+# one job at a time unless a caller picks another runner: torch's thread count is global
+@flow(name="bench-sysid", task_runner=ThreadPoolTaskRunner(max_workers=1))
 def bench_sysid(
     datasets: list[str],
     models: list[str],

@@ -360,6 +360,38 @@ def ui(
         raise typer.Exit(0) from None
 
 
+@app.command("serve")
+def serve(
+    watch: Annotated[Path, typer.Option(help="Folder of catalog *.yaml files to ingest.")] = Path(
+        "datasets/incoming"
+    ),
+    store: StoreOption = DEFAULT_STORE,
+    out: Annotated[Path, typer.Option(help="Folder of the benchmark files.")] = Path("bench"),
+    ingest_cron: Annotated[str, typer.Option(help="Cron of the watched-folder ingest (UTC).")] = (
+        "0 2 * * *"
+    ),
+    retrain_cron: Annotated[str, typer.Option(help="Cron of champion retraining (UTC).")] = (
+        "0 3 * * 0"
+    ),
+) -> None:
+    """Serve the scheduled deployments (nightly ingest, weekly retraining, the benchmark on
+    demand) until Ctrl-C; runs show in the Prefect UI of the server at PREFECT_API_URL."""
+    _check_tracking()
+    if not watch.is_dir():
+        _fail(DataError(watch, "watched folder does not exist (create it or pass --watch)"))
+    apply_prefect_defaults()
+    from pipelines.deployments import serve_deployments
+
+    benchmark = {
+        "datasets": DATASET_GROUPS["real"], "models": ["arx", "gp-narx", "msgp"],
+        "seeds": parse_seeds("5"),
+    }  # fmt: skip
+    serve_deployments(
+        watch.absolute(), store.absolute(), out.absolute(),
+        ingest_cron=ingest_cron, retrain_cron=retrain_cron, benchmark=benchmark,
+    )  # fmt: skip
+
+
 @app.command("demo")
 def demo(
     store: StoreOption = DEFAULT_STORE,

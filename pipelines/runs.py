@@ -1,7 +1,8 @@
 """What every training run records in MLflow, with the same names for every model family.
 
 - params: every constructor argument, ``dataset``, ``dataset_sha256``, ``seed``,
-  ``git_commit`` (also as tags, with ``model``);
+  ``git_commit`` (also as tags, with ``model``), ``options`` (JSON: the arguments that
+  replaced the benchmark configuration);
 - step metrics: the model's callback metrics as ``curve/<name>`` (``curve/loss`` for all);
 - metrics: ``rmse``, ``nll``, ``coverage95`` (test data, original units),
   ``train_seconds``, ``predict_seconds``, ``iterations``; a diverged free simulation has
@@ -12,6 +13,7 @@
 
 from __future__ import annotations
 
+import json
 import tempfile
 import time
 from dataclasses import dataclass
@@ -79,7 +81,9 @@ def record_training(
         tags=identity | {"model": row.model},
     ) as run:
         run_id = run.info.run_id
-        mlflow.log_params({k: str(v) for k, v in result.configuration.items()} | identity)
+        options = {"options": json.dumps(spec.options, sort_keys=True)}  # what retraining reuses
+        params = {k: str(v) for k, v in result.configuration.items()} | identity | options
+        mlflow.log_params(params)
         now = int(time.time() * 1000)
         steps = [
             Metric(f"curve/{key}", float(value), now, step)

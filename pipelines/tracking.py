@@ -7,6 +7,7 @@ Embedded by default: a SQLite store ``mlflow/mlflow.db`` with artifacts under
 
 from __future__ import annotations
 
+import logging
 import os
 import subprocess
 import urllib.error
@@ -28,8 +29,15 @@ class TrackingError(RuntimeError):
 
 
 def tracking_uri() -> str:
-    """``MLFLOW_TRACKING_URI`` or the embedded SQLite store."""
-    return os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
+    """``MLFLOW_TRACKING_URI`` or the embedded SQLite store.
+
+    A plain ``postgresql://`` names the installed psycopg2 driver: SQLAlchemy 2.1 would
+    otherwise look for psycopg 3.
+    """
+    uri = os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
+    if uri.startswith("postgresql://"):
+        uri = "postgresql+psycopg2://" + uri.removeprefix("postgresql://")
+    return uri
 
 
 def artifact_root() -> str:
@@ -98,7 +106,9 @@ def use_tracking_store() -> str:
 
     uri = tracking_uri()
     check_tracking_store(uri)
-    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # log noise
+    # MLflow narrates schema migrations and every registration at INFO; runs say it all
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    logging.getLogger("mlflow").setLevel(logging.WARNING)
     mlflow.set_tracking_uri(uri)
     experiment = mlflow.get_experiment_by_name(EXPERIMENT)
     if experiment is not None:

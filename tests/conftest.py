@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import socket
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -32,6 +33,14 @@ def snapshot(root: Path) -> dict[str, bytes]:
     return {
         str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
     }
+
+
+def free_port() -> int:
+    """A loopback port nobody listens on (for servers the tests start)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
 
 
 def store_with(store: Path, *names: str) -> Path:
@@ -84,6 +93,22 @@ def tracking_store(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
             os.environ.pop(key, None)
         else:
             os.environ[key] = value
+
+
+@pytest.fixture
+def own_tracking_store(
+    tmp_path: Path, tracking_store: str, monkeypatch: pytest.MonkeyPatch
+) -> Iterator[str]:
+    """A tracking store of one test alone (registry versions count from 1), for this process
+    and the subprocesses it starts; the session store is back afterwards."""
+    import mlflow
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    monkeypatch.setenv("DEFT_MLFLOW_ARTIFACTS", str(tmp_path / "artifacts"))
+    mlflow.set_tracking_uri(uri)  # clients made without a URI follow this, not the env
+    yield uri
+    mlflow.set_tracking_uri(tracking_store)
 
 
 @pytest.fixture(autouse=True)
