@@ -11,6 +11,8 @@ workers never write to the tracking store.
 from __future__ import annotations
 
 import json
+import logging
+import os
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Literal
@@ -183,6 +185,9 @@ def task_runner(
         return ThreadPoolTaskRunner(max_workers=1)
     if runner != "dask":
         raise ValueError(f"unknown runner '{runner}' (known: sequential, dask)")
+    # distributed narrates every worker start and stop at INFO (workers inherit the env)
+    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
+    logging.getLogger("distributed").setLevel(logging.WARNING)
     from prefect_dask.task_runners import DaskTaskRunner
 
     if dask_address:
