@@ -162,3 +162,16 @@ def test_cli_runs_the_benchmark(tmp_path: Path) -> None:
     assert json.loads(out.read_text())["rows"][0]["dataset"] == "furnace"
     bad = CliRunner().invoke(app, ["bench", "sysid", "--models", "nope", "--json", str(out)])
     assert bad.exit_code == 2 and "unknown models" in bad.output
+
+
+def test_an_existing_dask_scheduler_runs_the_grid(tmp_path: Path) -> None:
+    from distributed import LocalCluster
+
+    store = store_with(tmp_path / "store", "furnace")
+    one = run_benchmark(["furnace"], ["arx"], [1], tmp_path / "one.json", store)
+    with LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=None) as cluster:
+        two = run_benchmark(
+            ["furnace"], ["arx"], [1], tmp_path / "two.json", store,
+            runner="dask", dask_address=cluster.scheduler_address,
+        )  # fmt: skip
+    assert [r["rmse"] for r in one["rows"]] == [r["rmse"] for r in two["rows"]]
