@@ -1,0 +1,171 @@
+"""Multivariate PID control as a static state feedback on an augmented state (PILCO-PID).
+
+The physical state ``x_t`` is augmented to ``z_t = (x_t, e_{t-1}, dT sum_{tau<t} e_tau)``
+(eq. 33); with the desired state ``x_des,t`` (eq. 34) every further quantity the PID law
+needs is a linear function (eqs. 35-40)::
+
+    z~_t = (z_t, x_des,t, e_t, dT sum_{tau<=t} e_tau, (e_t - e_{t-1}) / dT)
+
+and the controller is ``u_t = K(theta) (e_t, I_t, D_t)`` (eq. 41) with structural zeros in
+``K`` (eqs. 42-43). Because every step is linear, a Gaussian over ``(z_t, x_des,t)`` stays
+Gaussian and its moments follow exactly (:func:`augmentation_matrix`).
+
+Shapes: ``Dx`` physical state, ``De`` error (a subset of the state chosen by
+``error_index``), ``Du`` commands.
+
+References:
+    Doerr (2021), Sec. 4.1-4.2, eqs. 29-45.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import Tensor
+
+
+@dataclass(frozen=True)
+class PIDStructure:
+    """Which entries of ``K`` (``Du x 3 De``, columns ``[e, I, D]``) are free parameters.
+
+    Args:
+        num_inputs: ``Du``.
+        num_errors: ``De``.
+        entries: per parameter, in ``theta``'s order, its name and ``(row, column)`` in ``K``;
+            all other entries are structural zeros.
+    """
+
+    num_inputs: int
+    num_errors: int
+    entries: tuple[tuple[str, int, int], ...]
+
+    def __post_init__(self) -> None:
+        places = [(r, c) for _, r, c in self.entries]
+        if len(set(places)) != len(places):
+            raise ValueError("two PID parameters share one gain entry")
+        for name, row, col in self.entries:
+            if not (0 <= row < self.num_inputs and 0 <= col < 3 * self.num_errors):
+                raise ValueError(
+                    f"gain '{name}' at ({row}, {col}) is outside K of shape "
+                    f"({self.num_inputs}, {3 * self.num_errors})"
+                )
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(name for name, _, _ in self.entries)
+
+    @property
+    def num_parameters(self) -> int:
+        return len(self.entries)
+
+    def gain_matrix(self, theta: Tensor) -> Tensor:
+        """``K(theta)``, shape ``(Du, 3 De)``, differentiable in ``theta`` ``(P,)``.
+
+        Raises:
+            ValueError: when ``theta`` has the wrong length.
+        """
+        if theta.shape != (self.num_parameters,):
+            raise ValueError(
+                f"gains of shape {tuple(theta.shape)} do not fit the structure "
+                f"{self.names} ({self.num_parameters} parameters)"
+            )
+        rows = torch.as_tensor([r for _, r, _ in self.entries], dtype=torch.long)
+        cols = torch.as_tensor([c for _, _, c in self.entries], dtype=torch.long)
+        gains = torch.zeros(self.num_inputs, 3 * self.num_errors, dtype=theta.dtype)
+        return gains.index_put((rows, cols), theta)
+
+
+def cartpole_structure() -> PIDStructure:
+    """The thesis' PID (cart position) + PD (pole angle) on one acceleration command, errors
+    ``(x, theta)``: ``theta = (Kp_x, Ki_x, Kd_x, Kp_theta, Kd_theta)`` (eq. 43, Sec. 4.3.1)."""
+    # columns of K: e_x, e_theta, I_x, I_theta, D_x, D_theta
+    entries = (
+        ("Kp_x", 0, 0),
+        ("Ki_x", 0, 2),
+        ("Kd_x", 0, 4),
+        ("Kp_theta", 0, 1),
+        ("Kd_theta", 0, 5),
+    )
+    return PIDStructure(1, 2, entries)
+
+
+def augmentation_matrix(state_dim: int, error_index: list[int], dt: float) -> Tensor:
+    """The linear map from ``(z_t, x_des,t)`` to ``z~_t`` (eqs. 34-40).
+
+    ``z_t = (x_t (Dx), e_{t-1} (De), I_{t-1} (De))``, ``x_des,t`` has ``De`` entries (the
+    desired values of the errored state components), and
+    ``z~_t = (z_t, x_des,t, e_t, I_t, D_t)``.
+
+    Returns:
+        Shape ``(Dx + 6 De, Dx + 3 De)``.
+    """
+    dx, de = state_dim, len(error_index)
+    n_in = dx + 3 * de
+    eye = torch.eye(de, dtype=torch.float64)
+    select = torch.zeros(de, dx, dtype=torch.float64)
+    select[torch.arange(de), torch.as_tensor(error_index)] = 1.0
+    # row blocks of the error: e_t = x_des - x[error_index] (35)
+    error = torch.zeros(de, n_in, dtype=torch.float64)
+    error[:, :dx] = -select
+    error[:, dx + 2 * de :] = eye
+    previous = torch.zeros(de, n_in, dtype=torch.float64)
+    previous[:, dx : dx + de] = eye
+    integral = torch.zeros(de, n_in, dtype=torch.float64)
+    integral[:, dx + de : dx + 2 * de] = eye
+    return torch.cat(
+        [
+            torch.eye(n_in, dtype=torch.float64),
+            error,  # e_t
+            integral + dt * error,  # I_t = I_{t-1} + dT e_t (37)
+            (error - previous) / dt,  # D_t (36)
+        ]
+    )
+
+
+def initial_pid_state(x0_error: Tensor) -> tuple[Tensor, Tensor]:
+    """``(e_{-1}, I_{-1})`` of eq. 45: the initial error (no derivative kick) and zero."""
+    return x0_error.clone(), torch.zeros_like(x0_error)
+
+
+@dataclass
+class PIDController:
+    """The discrete PID law of eq. 32 run on a plant (deterministic, stateful).
+
+    Args:
+        structure: the gain structure.
+        theta: gains ``(P,)``.
+        dt: controller period, s.
+        error_index: which measured outputs are controlled (``De``).
+        goal: desired outputs ``(t) -> (De,)``; ``None``: zero.
+    """
+
+    structure: PIDStructure
+    theta: NDArray[np.float64]
+    dt: float
+    error_index: tuple[int, ...]
+    goal: object = None
+
+    def __post_init__(self) -> None:
+        self.gains = self.structure.gain_matrix(torch.as_tensor(self.theta)).numpy()
+        self.previous: NDArray[np.float64] | None = None
+        self.integral = np.zeros(len(self.error_index))
+
+    def desired(self, t: float) -> NDArray[np.float64]:
+        if callable(self.goal):
+            return np.asarray(self.goal(t), dtype=np.float64)
+        return np.zeros(len(self.error_index))
+
+    def __call__(self, t: float, y: NDArray[np.float64]) -> NDArray[np.float64]:
+        error = self.desired(t) - y[list(self.error_index)]
+        if self.previous is None:
+            self.previous = error  # eq. 45
+        self.integral = self.integral + self.dt * error
+        derivative = (error - self.previous) / self.dt
+        self.previous = error
+        command: NDArray[np.float64] = self.gains @ np.concatenate(
+            [error, self.integral, derivative]
+        )
+        return command

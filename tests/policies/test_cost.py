@@ -1,0 +1,59 @@
+"""Closed-form saturating cost and squashing against Monte Carlo and finite differences."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from policies.cost import expected_saturating_cost, saturating_cost, squash_moments
+
+Q = torch.diag(torch.tensor([1 / 0.2**2, 1 / 0.02**2], dtype=torch.float64))  # eq. 55's Q
+
+
+def _gaussian(seed: int, dim: int, scale: float) -> tuple[torch.Tensor, torch.Tensor]:
+    rng = np.random.default_rng(seed)
+    root = rng.standard_normal((dim, dim)) * scale
+    return (
+        torch.as_tensor(rng.standard_normal(dim) * scale),
+        torch.as_tensor(root @ root.T + 1e-4 * np.eye(dim)),
+    )
+
+
+def test_expected_cost_matches_monte_carlo() -> None:
+    mean, cov = _gaussian(0, 2, 0.03)
+    target = torch.tensor([0.01, -0.005], dtype=torch.float64)
+    closed = float(expected_saturating_cost(mean, cov, target, Q))
+    rng = np.random.default_rng(1)
+    z = torch.as_tensor(rng.multivariate_normal(mean.numpy(), cov.numpy(), size=400_000))
+    values = saturating_cost(z, target, Q).numpy()
+    assert abs(values.mean() - closed) < 4 * values.std() / np.sqrt(len(values))
+    assert 0.05 < closed < 0.95  # a regime where the saturation matters
+
+
+def test_expected_cost_gradient_matches_finite_differences() -> None:
+    mean, cov = _gaussian(2, 3, 0.05)
+    weight = torch.diag(torch.tensor([25.0, 4.0, 0.0], dtype=torch.float64))  # singular W
+    target = torch.zeros(3, dtype=torch.float64)
+    mean.requires_grad_(True)
+    cov.requires_grad_(True)
+    torch.autograd.gradcheck(
+        lambda m, s: expected_saturating_cost(m, (s + s.T) / 2, target, weight),
+        (mean, cov),
+        eps=1e-6,
+        atol=1e-7,
+    )
+
+
+def test_squash_moments_match_monte_carlo() -> None:
+    mean, cov = _gaussian(3, 2, 1.5)
+    limit = torch.tensor([3.0, 2.0], dtype=torch.float64)
+    out_mean, out_cov, jacobian = squash_moments(mean, cov, limit)
+    rng = np.random.default_rng(4)
+    u = rng.multivariate_normal(mean.numpy(), cov.numpy(), size=400_000)
+    squashed = limit.numpy() * np.sin(u / limit.numpy())
+    se = squashed.std(0) / np.sqrt(len(u))
+    assert np.all(np.abs(squashed.mean(0) - out_mean.numpy()) < 4 * se)
+    np.testing.assert_allclose(np.cov(squashed.T), out_cov.numpy(), rtol=0.02, atol=0.01)
+    cross = ((u - u.mean(0)).T @ (squashed - squashed.mean(0))) / len(u)
+    np.testing.assert_allclose(cross, cov.numpy() @ jacobian.numpy(), rtol=0.03, atol=0.02)
+    assert np.all(np.abs(squashed) <= limit.numpy())

@@ -1,0 +1,61 @@
+"""The MuJoCo plants: hidden servo lag, sensor noise, safety limits, the common interface."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from policies.plants import make_plant, run_episode
+from policies.plants.cartpole_lag import CartpoleLag
+
+pytestmark = pytest.mark.mujoco
+
+
+def test_the_realized_acceleration_lags_the_command() -> None:
+    plant = CartpoleLag(seed=0)
+    plant.reset(np.zeros(4))
+    velocities = [0.0]
+    for _ in range(30):  # a 1 m/s^2 step held for 0.3 s
+        plant.step(np.array([1.0]))
+        velocities.append(plant.state[2])
+    acceleration = np.diff(velocities) / plant.dt
+    # the lag and the slide's Coulomb friction (a dead band until the servo force exceeds
+    # it) hold the cart back for the first periods, then it follows the command
+    assert acceleration[:3].max() < 0.2
+    assert 0.3 < acceleration[3] < 0.9
+    assert 0.95 < acceleration[-5:].mean() < 1.05
+
+
+def test_sensor_noise_and_clipping() -> None:
+    plant = CartpoleLag(seed=3)
+    measured = np.array([plant.reset(np.zeros(4)) for _ in range(2000)])
+    std = measured.std(0)
+    assert std[0] == pytest.approx(0.001, rel=0.1)
+    assert std[1] == pytest.approx(math.radians(0.3), rel=0.1)
+    rollout = run_episode(plant, lambda t, y: np.array([10.0]), seconds=0.2)
+    assert rollout.u.max() == 3.0  # commands clipped to +/- 3 m/s^2
+
+
+def test_safety_limits_end_the_episode() -> None:
+    plant = make_plant("cartpole-lag", seed=1)
+    rollout = run_episode(plant, lambda t, y: np.zeros(1))
+    assert rollout.terminated and rollout.seconds < 5  # the pole falls past 30 deg
+    assert rollout.y.shape == (len(rollout.t), 2) and rollout.u.shape == (len(rollout.t), 1)
+
+
+def test_gymnasium_pendulum_behind_the_same_interface() -> None:
+    plant = make_plant("inverted-pendulum", seed=1)
+    assert plant.dt == pytest.approx(0.04) and plant.episode_seconds == pytest.approx(40.0)
+    rollout = run_episode(plant, lambda t, y: np.zeros(1))
+    assert rollout.terminated and rollout.y.shape[1] == 2
+
+
+def test_bad_names_and_commands_are_refused() -> None:
+    with pytest.raises(ValueError, match="unknown plant 'nope'"):
+        make_plant("nope")
+    with pytest.raises(ValueError, match="is not a finite vector of shape"):
+        run_episode(make_plant("cartpole-lag"), lambda t, y: np.array([np.nan]))
+    with pytest.raises(ValueError, match="is not a finite vector of shape"):
+        run_episode(make_plant("cartpole-lag"), lambda t, y: np.zeros(2))
