@@ -25,6 +25,9 @@ class MomentMatch:
     """``Cov[f]``, shape ``(B, E, E)``."""
     input_cov: Tensor
     """``Cov[x, f]``, shape ``(B, D, E)``."""
+    input_gain: Tensor
+    """``V`` with ``Cov[x, f] = Sigma V``, shape ``(B, D, E)``: the cross-covariance of any
+    ``w`` jointly Gaussian with ``x`` is ``Cov[w, x] V`` (no inverse of ``Sigma`` needed)."""
 
 
 def moment_match(posterior: GPPosterior, mean: Tensor, cov: Tensor) -> MomentMatch:
@@ -84,7 +87,8 @@ def moment_match(posterior: GPPosterior, mean: Tensor, cov: Tensor) -> MomentMat
     )  # (B, E, P)
     bq = beta[None] * log_q.exp()  # (B, E, P)
     out_mean = bq.sum(-1)
-    input_cov = cov @ (bq[..., None] * sol).sum(-2).transpose(-1, -2)  # (B, D, E)
+    input_gain = (bq[..., None] * sol).sum(-2).transpose(-1, -2)  # (B, D, E)
+    input_cov = cov @ input_gain
 
     # second moments
     inv_lam = 1 / lam  # (E, D)
@@ -115,4 +119,4 @@ def moment_match(posterior: GPPosterior, mean: Tensor, cov: Tensor) -> MomentMat
     out_cov = 0.5 * (out_cov + out_cov.transpose(-1, -2))
     if num_out != out_mean.shape[-1]:  # pragma: no cover - shapes tie by construction
         raise ValueError("output dimension mismatch")
-    return MomentMatch(mean=out_mean, cov=out_cov, input_cov=input_cov)
+    return MomentMatch(mean=out_mean, cov=out_cov, input_cov=input_cov, input_gain=input_gain)
