@@ -55,6 +55,20 @@ class GPPosterior:
         reduce = ((k @ self.precision) * k).sum(-1).T
         return mean, (self.variance[None, :] - reduce).clamp_min(1e-12)
 
+    def rescaled(self, input_scale: Tensor, output_scale: Tensor) -> GPPosterior:
+        """The same GP for inputs ``x * input_scale`` ``(D,)`` and outputs
+        ``f * output_scale`` ``(E,)``: exact for the SE kernel (a GP trained on standardized
+        data, used in physical units)."""
+        c = output_scale
+        return GPPosterior(
+            inducing=self.inducing * input_scale,
+            beta=self.beta / c[:, None],
+            precision=self.precision / (c**2)[:, None, None],
+            lengthscale=self.lengthscale * input_scale,
+            variance=self.variance * c**2,
+            noise=self.noise * c**2,
+        )
+
 
 class SparseGP(PyroModule):
     """FITC sparse GP with one SE-ARD GP per output, sharing the inducing inputs.

@@ -127,3 +127,24 @@ def test_training_increases_the_evidence() -> None:
     assert losses[-1] < losses[0] - 0.5
     mean, _ = gp.posterior(x, y).predict(x)
     assert (mean - torch.sin(2 * x)).pow(2).mean().sqrt() < 0.1
+
+
+def test_rescaled_posterior_predicts_in_the_new_units() -> None:
+    rng = torch.Generator().manual_seed(0)
+    p = GPPosterior(
+        inducing=torch.randn(5, 3, generator=rng, dtype=torch.float64),
+        beta=torch.randn(2, 5, generator=rng, dtype=torch.float64),
+        precision=0.1 * torch.eye(5, dtype=torch.float64).expand(2, 5, 5),
+        lengthscale=torch.rand(2, 3, generator=rng, dtype=torch.float64) + 0.5,
+        variance=torch.tensor([1.0, 2.0], dtype=torch.float64),
+        noise=torch.tensor([0.1, 0.2], dtype=torch.float64),
+    )
+    a, c = (
+        torch.tensor([2.0, 0.5, 3.0], dtype=torch.float64),
+        torch.tensor([4.0, 0.1], dtype=torch.float64),
+    )
+    x = torch.randn(7, 3, generator=rng, dtype=torch.float64)
+    mean, var = p.predict(x)
+    scaled_mean, scaled_var = p.rescaled(a, c).predict(x * a)
+    torch.testing.assert_close(scaled_mean, mean * c)
+    torch.testing.assert_close(scaled_var, var * c**2)

@@ -1,0 +1,329 @@
+"""PILCO-PID (thesis Alg. 2): tune a multivariate PID from zero gains with a GP-NARX model.
+
+Random rollouts with white-noise commands, then per iteration: fit the GP on every rollout
+so far (output differences, standardized data, FITC type-II maximum likelihood), optimize
+the gains by L-BFGS on the expected saturating cost of the moment-matched closed loop
+(:mod:`policies.propagation`), run them on the plant, add the rollout; stop when an episode
+runs its full length without hitting a safety limit and ends settled at the goal.
+
+The controller runs every ``hold`` plant periods (the model's period, 25 Hz on
+``cartpole-lag``'s 100 Hz): the command is held, the last measurement of the interval
+closes the loop. Commands are squashed by ``limit * sin(u / limit)`` on the plant exactly as
+in the prediction.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import Tensor
+
+from policies.cost import saturating_cost
+from policies.pid import PIDController, PIDStructure
+from policies.plants.base import Plant, Rollout, Signal, run_episode
+from policies.propagation import ClosedLoopPrediction, ClosedLoopSetup, predict
+from sysid.gp import GPPosterior, SparseGP
+from sysid.simulate import regressors
+
+F64 = torch.float64
+
+
+@dataclass(frozen=True)
+class PilcoPidConfig:
+    """The problem and the learning budget.
+
+    Args:
+        structure: gain structure (``theta`` starts at zero).
+        error_index: controlled outputs (``De``).
+        error_weight: diagonal of ``Q`` (eq. 55), ``(De,)``.
+        command_weight: diagonal of ``R``, ``(Du,)``.
+        hold: plant periods per controller period.
+        history_y: ``L_y`` of the GP-NARX model.
+        history_u: ``L_u``.
+        horizon_seconds: prediction horizon of the policy optimization.
+        random_rollouts: white-noise rollouts before the first iteration.
+        random_std: std of the white-noise commands.
+        max_iterations: policy iterations after the random rollouts.
+        num_inducing: FITC inducing inputs.
+        gp_steps: L-BFGS iterations of the GP hyperparameters.
+        policy_steps: L-BFGS iterations of the gains per iteration.
+        seed: seeds the random commands and the GP's inducing inputs.
+    """
+
+    structure: PIDStructure
+    error_index: tuple[int, ...]
+    error_weight: tuple[float, ...]
+    command_weight: tuple[float, ...]
+    hold: int = 1
+    history_y: int = 2
+    history_u: int = 2
+    horizon_seconds: float = 10.0
+    random_rollouts: int = 4
+    random_std: float = 1.0
+    max_iterations: int = 8
+    num_inducing: int = 100
+    gp_steps: int = 100
+    policy_steps: int = 30
+    seed: int = 0
+
+
+class HeldPlant:
+    """A plant driven every ``hold`` periods: the command is held, the last measurement
+    returned (the controller's and the model's sampling)."""
+
+    def __init__(self, plant: Plant, hold: int) -> None:
+        self.plant, self.hold = plant, hold
+        self.name = plant.name
+        self.dt = plant.dt * hold
+        self.episode_seconds = plant.episode_seconds
+        self.inputs: tuple[Signal, ...] = plant.inputs
+        self.outputs: tuple[Signal, ...] = plant.outputs
+        self.command_limit = plant.command_limit
+
+    def reset(self, initial_state: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        return self.plant.reset(initial_state)
+
+    def step(self, command: NDArray[np.float64]) -> tuple[NDArray[np.float64], bool]:
+        for _ in range(self.hold):
+            y, stop = self.plant.step(command)
+            if stop:
+                return y, True
+        return y, False
+
+
+@dataclass
+class Iteration:
+    """One policy iteration."""
+
+    theta: list[float]
+    predicted_cost: float
+    """Mean expected cost per step over the horizon."""
+    experienced_cost: float
+    """Mean cost per step of the rollout over the horizon (steps after a fall cost 1)."""
+    rollout_seconds: float
+    success: bool
+    """See :func:`settled`."""
+    prediction: ClosedLoopPrediction
+    rollout: Rollout
+    jitter: float
+    """Relative jitter the GP's factorization needed (reported, never silent)."""
+    note: str | None = None
+    """Why the policy search stopped early, if it did (a non-finite cost, say)."""
+
+
+@dataclass
+class PilcoPidResult:
+    """The whole learning run."""
+
+    rollouts: list[Rollout] = field(default_factory=list)
+    iterations: list[Iteration] = field(default_factory=list)
+    posterior: GPPosterior | None = None
+
+    @property
+    def interaction_seconds(self) -> float:
+        return float(sum(r.seconds for r in self.rollouts))
+
+    @property
+    def success(self) -> bool:
+        return bool(self.iterations) and self.iterations[-1].success
+
+
+def fit_dynamics(rollouts: list[Rollout], config: PilcoPidConfig) -> tuple[GPPosterior, float]:
+    """GP-NARX on output differences from every rollout; returns the posterior in physical
+    units and the jitter it needed."""
+    pairs = [
+        regressors(torch.as_tensor(r.u), torch.as_tensor(r.y), config.history_u, config.history_y)
+        for r in rollouts
+        if len(r.t) > max(config.history_u, config.history_y)
+    ]
+    if not pairs:
+        raise ValueError("no rollout is longer than the model's history")
+    x = torch.cat([p[0] for p in pairs])
+    dy = rollouts[0].y.shape[1]
+    delta = torch.cat([p[1] for p in pairs]) - x[:, :dy]
+    x_scale = x.std(0).clamp_min(1e-9)
+    d_scale = delta.std(0).clamp_min(1e-9)
+    xs, ds = x / x_scale, delta / d_scale
+    generator = torch.Generator().manual_seed(config.seed)
+    chosen = torch.randperm(xs.shape[0], generator=generator)[: config.num_inducing]
+    gp = SparseGP(xs[chosen].clone(), dy, noise=0.1, lengthscale=1.0)
+    gp.fit(xs, ds, num_steps=config.gp_steps, snr_max=500.0, lengthscale_max=100.0)
+    with torch.no_grad():
+        posterior = gp.posterior(xs, ds)
+        detached = GPPosterior(
+            **{k: getattr(posterior, k).detach() for k in GPPosterior.__dataclass_fields__}
+        )
+    return detached.rescaled(x_scale, d_scale), gp.last_jitter
+
+
+def closed_loop_setup(
+    posterior: GPPosterior, plant: HeldPlant, config: PilcoPidConfig
+) -> ClosedLoopSetup:
+    return ClosedLoopSetup(
+        posterior=posterior,
+        noise=posterior.noise,
+        history_y=config.history_y,
+        history_u=config.history_u,
+        structure=config.structure,
+        error_index=config.error_index,
+        dt=plant.dt,
+        limit=torch.as_tensor(plant.command_limit, dtype=F64),
+        error_weight=torch.diag(torch.tensor(config.error_weight, dtype=F64)),
+        command_weight=torch.diag(torch.tensor(config.command_weight, dtype=F64)),
+    )
+
+
+def _start(rollouts: list[Rollout], config: PilcoPidConfig) -> tuple[Tensor, Tensor, Tensor]:
+    """The start the plant resets to, as seen in the rollouts: mean and variance of the first
+    measurement, held over the window; commands zero."""
+    first = np.array([r.y[0] for r in rollouts])
+    y0 = torch.as_tensor(first.mean(0), dtype=F64)
+    var = torch.as_tensor(first.var(0) + 1e-12, dtype=F64)
+    du = rollouts[0].u.shape[1]
+    return y0.repeat(config.history_y, 1), torch.zeros(config.history_u - 1, du, dtype=F64), var
+
+
+def gain_scale(setup: ClosedLoopSetup) -> Tensor:
+    """A natural unit per gain, so that L-BFGS sees parameters of order one: the gain that
+    turns an error of the cost's width ``1/sqrt(Q)`` (over 1 s for I, per 0.1 s for D) into
+    the command limit."""
+    width = 1 / setup.error_weight.diagonal().sqrt()
+    de = width.shape[0]
+    scales = []
+    for _, row, col in setup.structure.entries:
+        kind, error = divmod(col, de)
+        per = {0: 1.0, 1: 1.0, 2: 0.1}[kind]  # P, I (per second), D (times 0.1 s)
+        scales.append(float(setup.limit[row]) / float(width[error]) * per)
+    return torch.tensor(scales, dtype=F64)
+
+
+def optimize_gains(
+    setup: ClosedLoopSetup,
+    theta: Tensor,
+    start: tuple[Tensor, Tensor, Tensor],
+    goal: Tensor,
+    steps: int,
+) -> tuple[Tensor, float, str | None]:
+    """L-BFGS on the mean expected cost per step (in :func:`gain_scale` units); a step that
+    produces NaN or a failed factorization ends the search at the best finite gains.
+
+    Returns:
+        The gains, their mean expected cost, and why the search stopped early (or ``None``).
+    """
+    y_window, u_window, var = start
+    scale = gain_scale(setup)
+    params = (theta / scale).clone().requires_grad_(True)
+    optimizer = torch.optim.LBFGS(
+        [params], lr=1.0, max_iter=steps, history_size=20, line_search_fn="strong_wolfe"
+    )
+    best: tuple[Tensor, float] = (theta.clone(), math.inf)
+
+    def closure() -> Tensor:
+        nonlocal best
+        optimizer.zero_grad()
+        loss = predict(setup, params * scale, y_window, u_window, goal, var).cost.mean()
+        if not torch.isfinite(loss):
+            raise FloatingPointError("expected cost is not finite")
+        loss.backward()  # type: ignore[no-untyped-call]
+        if float(loss.detach()) < best[1]:
+            best = ((params * scale).detach().clone(), float(loss.detach()))
+        return loss
+
+    try:
+        optimizer.step(closure)  # type: ignore[no-untyped-call]
+    except (FloatingPointError, ValueError, RuntimeError) as error:  # LinAlgError included
+        # keep the best finite gains seen, and say so; never a NaN controller
+        return best[0], best[1], f"policy search stopped early: {error}"
+    return best[0], best[1], None
+
+
+def squashed(
+    controller: PIDController, limit: NDArray[np.float64]
+) -> Callable[..., NDArray[np.float64]]:
+    """The controller with the prediction's sine squashing."""
+
+    def command(t: float, y: NDArray[np.float64]) -> NDArray[np.float64]:
+        out: NDArray[np.float64] = limit * np.sin(controller(t, y) / limit)
+        return out
+
+    return command
+
+
+def rollout_cost(rollout: Rollout, config: PilcoPidConfig, steps: int) -> float:
+    """Mean cost per step of eq. 55 over ``steps`` controller steps (a fall costs 1 after)."""
+    y = torch.as_tensor(rollout.y[1:, list(config.error_index)])
+    u = torch.as_tensor(rollout.u[:-1])
+    weight = torch.diag(torch.tensor(config.error_weight + config.command_weight, dtype=F64))
+    costs = saturating_cost(
+        torch.cat([-y, u], 1), torch.zeros(y.shape[1] + u.shape[1], dtype=F64), weight
+    )
+    values = costs[:steps].tolist()
+    values += [1.0] * (steps - len(values))
+    return float(np.mean(values))
+
+
+def settled(rollout: Rollout, config: PilcoPidConfig, goal: NDArray[np.float64]) -> bool:
+    """The episode ran its full length and its last tenth stayed within the cost's widths
+    ``1/sqrt(Q)`` of the goal (RMS per controlled output): balanced, not merely bounded."""
+    if rollout.terminated:
+        return False
+    tail = rollout.y[-max(1, len(rollout.t) // 10) :, list(config.error_index)] - goal
+    width = 1 / np.sqrt(np.array(config.error_weight))
+    return bool(np.all(np.sqrt((tail**2).mean(0)) < width))
+
+
+def run_pilco_pid(
+    plant: Plant,
+    config: PilcoPidConfig,
+    *,
+    theta: NDArray[np.float64] | None = None,
+    rollouts: list[Rollout] | None = None,
+    callback: Callable[[int, Iteration], None] | None = None,
+) -> PilcoPidResult:
+    """Alg. 2 from zero gains (or ``theta``), starting with random rollouts unless earlier
+    ``rollouts`` are given."""
+    held = HeldPlant(plant, config.hold)
+    rng = np.random.default_rng(config.seed)
+    result = PilcoPidResult(rollouts=list(rollouts or []))
+    if not result.rollouts:
+        for _ in range(config.random_rollouts):
+            noise = lambda t, y: rng.normal(0.0, config.random_std, held.command_limit.shape)  # noqa: E731
+            result.rollouts.append(run_episode(held, noise))
+    gains = torch.zeros(config.structure.num_parameters, dtype=F64)
+    if theta is not None:
+        gains = torch.as_tensor(theta, dtype=F64)
+    steps = round(config.horizon_seconds / held.dt)
+    goal = torch.zeros(steps, len(config.error_index), dtype=F64)
+    for k in range(config.max_iterations):
+        posterior, jitter = fit_dynamics(result.rollouts, config)
+        result.posterior = posterior
+        setup = closed_loop_setup(posterior, held, config)
+        start = _start(result.rollouts, config)
+        gains, predicted, note = optimize_gains(setup, gains, start, goal, config.policy_steps)
+        with torch.no_grad():
+            prediction = predict(setup, gains, *start[:2], goal, start[2])
+        controller = PIDController(config.structure, gains.numpy(), held.dt, config.error_index)
+        rollout = run_episode(held, squashed(controller, held.command_limit))
+        result.rollouts.append(rollout)
+        iteration = Iteration(
+            theta=gains.tolist(),
+            predicted_cost=predicted,
+            experienced_cost=rollout_cost(rollout, config, steps),
+            rollout_seconds=rollout.seconds,
+            success=settled(rollout, config, goal[-1].numpy()),
+            prediction=prediction,
+            rollout=rollout,
+            jitter=jitter,
+            note=note,
+        )
+        result.iterations.append(iteration)
+        if callback is not None:
+            callback(k, iteration)
+        if iteration.success:
+            break
+    return result

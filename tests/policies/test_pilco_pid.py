@@ -1,0 +1,61 @@
+"""The PILCO-PID loop on a linear plant with known good PD controllers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from policies.pid import PIDStructure
+from policies.pilco_pid import (
+    HeldPlant,
+    PilcoPidConfig,
+    closed_loop_setup,
+    optimize_gains,
+    run_pilco_pid,
+)
+from policies.plants import make_plant
+
+PD = PIDStructure(1, 1, (("Kp", 0, 0), ("Kd", 0, 2)))
+CONFIG = PilcoPidConfig(
+    PD, (0,), (1 / 0.5**2,), (1 / 2.0**2,), horizon_seconds=5.0, max_iterations=4,
+    num_inducing=50, gp_steps=50, policy_steps=20, seed=1,
+)  # fmt: skip
+
+
+def test_the_loop_stabilizes_a_double_integrator_from_zero_gains() -> None:
+    result = run_pilco_pid(make_plant("double-integrator", seed=1), CONFIG)
+    assert result.success and len(result.iterations) <= 4
+    kp, kd = result.iterations[-1].theta
+    # u = Kp e + Kd de/dt with e = -x: x'' + Kd x' + Kp x = 0 is stable for Kp, Kd > 0
+    assert kp > 0 and kd > 0
+    final = result.iterations[-1].rollout
+    assert not final.terminated and np.abs(final.y[-20:, 0]).max() < 0.1  # settled at 0
+    assert result.interaction_seconds == sum(r.seconds for r in result.rollouts)
+    assert len(result.rollouts) == 4 + len(result.iterations)
+    assert result.iterations[-1].predicted_cost < 0.5
+
+
+def test_a_non_finite_cost_keeps_the_best_finite_gains(monkeypatch: pytest.MonkeyPatch) -> None:
+    import policies.pilco_pid as loop
+
+    calls = {"n": 0}
+    real = loop.predict
+
+    def flaky(*args: object, **kwargs: object) -> object:
+        calls["n"] += 1
+        out = real(*args, **kwargs)  # type: ignore[arg-type]
+        if calls["n"] > 3:  # the factorization "fails" after three evaluations
+            return type(out)(out.y_mean, out.y_var, out.u_mean, out.u_var, out.cost * np.nan)
+        return out
+
+    rollouts = run_pilco_pid(make_plant("double-integrator", seed=2), CONFIG).rollouts[:4]
+    posterior, _ = loop.fit_dynamics(rollouts, CONFIG)
+    held = HeldPlant(make_plant("double-integrator"), 1)
+    setup = closed_loop_setup(posterior, held, CONFIG)
+    start = loop._start(rollouts, CONFIG)
+    goal = torch.zeros(50, 1, dtype=torch.float64)
+    monkeypatch.setattr(loop, "predict", flaky)
+    theta, cost, note = optimize_gains(setup, torch.zeros(2, dtype=torch.float64), start, goal, 20)
+    assert note is not None and "not finite" in note
+    assert torch.isfinite(theta).all() and np.isfinite(cost)
