@@ -59,3 +59,13 @@ def test_a_non_finite_cost_keeps_the_best_finite_gains(monkeypatch: pytest.Monke
     theta, cost, note = optimize_gains(setup, torch.zeros(2, dtype=torch.float64), start, goal, 20)
     assert note is not None and "not finite" in note
     assert torch.isfinite(theta).all() and np.isfinite(cost)
+
+
+def test_bayesian_optimization_baseline_counts_its_rollouts() -> None:
+    from policies.bo_pid import tune_by_bayesian_optimization
+
+    result = tune_by_bayesian_optimization(make_plant("double-integrator", 1), CONFIG, budget=12)
+    assert result.rollouts_to_success is not None and result.rollouts_to_success <= 12
+    assert len(result.evaluations) == result.rollouts_to_success
+    assert result.evaluations[-1].success and result.evaluations[-1].cost < 0.6
+    assert result.interaction_seconds == sum(e.rollout.seconds for e in result.evaluations)
