@@ -287,6 +287,54 @@ def bench_sysid(
     )
 
 
+@bench_app.command("pilco-pid")
+def bench_pilco_pid_command(
+    plant: Annotated[
+        str, typer.Option(help="cartpole-lag, inverted-pendulum, double-integrator.")
+    ] = ("cartpole-lag"),
+    seeds: Annotated[str, typer.Option(help="A count N (seeds 1..N) or a list '1,2,3'.")] = "5",
+    methods: Annotated[str, typer.Option(help="Comma-separated: pilco-pid, bayes-opt.")] = (
+        "pilco-pid,bayes-opt"
+    ),
+    iterations: Annotated[
+        int, typer.Option(help="Policy iterations after the random rollouts.")
+    ] = 8,
+    json_path: Annotated[Path, typer.Option("--json", help="Output JSON file.")] = Path(
+        "bench/pilco-pid.json"
+    ),
+    store: StoreOption = DEFAULT_STORE,
+) -> None:
+    """PILCO-PID and Bayesian optimization from zero gains per seed: rollouts and interaction
+    time to success, final cost and gains; JSON, figures, MLflow runs."""
+    from policies.pilco_pid import default_config
+    from policies.plants import PLANTS
+
+    if plant not in PLANTS:
+        raise typer.BadParameter(f"unknown plant '{plant}' (known: {', '.join(PLANTS)})")
+    try:
+        default_config(plant)
+    except ValueError as error:
+        raise typer.BadParameter(str(error)) from error
+    method_list = _split_list(methods)
+    if unknown := [m for m in method_list if m not in ("pilco-pid", "bayes-opt")]:
+        raise typer.BadParameter(f"unknown methods {unknown} (known: pilco-pid, bayes-opt)")
+    _check_tracking()
+    apply_prefect_defaults()
+    from pipelines.bench_pilco_pid import bench_pilco_pid
+
+    result = bench_pilco_pid(
+        plant, parse_seeds(seeds), str(json_path), str(store), method_list, iterations
+    )
+    for entry in result["summary"]:
+        console.print(
+            f"{entry['method']}: {entry['successes']}/{entry['seeds']} seeds succeeded; rollouts "
+            f"to success {entry['rollouts_to_success_mean']}, interaction s "
+            f"{entry['interaction_seconds_mean']}",
+            highlight=False,
+        )
+    console.print(f"wrote {json_path} and figures; runs in MLflow", soft_wrap=True)
+
+
 models_app = typer.Typer(help="Dynamics models in the MLflow registry.", no_args_is_help=True)
 app.add_typer(models_app, name="models")
 

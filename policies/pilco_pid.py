@@ -327,3 +327,28 @@ def run_pilco_pid(
         if iteration.success:
             break
     return result
+
+
+def default_config(plant: str, seed: int = 0) -> PilcoPidConfig:
+    """The thesis' problem on ``cartpole-lag`` (Sec. 4.3.1: PID on the cart position, PD on
+    the pole angle, eq. 55's Q and R, 25 Hz model, 10 s horizon, 4 random rollouts), and a
+    PD on the ``double-integrator`` test plant.
+
+    Raises:
+        ValueError: for a plant without a default problem.
+    """
+    if plant in ("cartpole-lag", "inverted-pendulum"):
+        from policies.pid import cartpole_structure
+
+        hold = 4 if plant == "cartpole-lag" else 1  # both then run at 25 Hz
+        return PilcoPidConfig(
+            cartpole_structure(), (0, 1), (1 / 0.2**2, 1 / 0.02**2), (1 / 0.4**2,),
+            hold=hold, history_y=4, history_u=6, horizon_seconds=10.0, seed=seed,
+        )  # fmt: skip
+    if plant == "double-integrator":
+        pd = PIDStructure(1, 1, (("Kp", 0, 0), ("Kd", 0, 2)))
+        return PilcoPidConfig(
+            pd, (0,), (1 / 0.5**2,), (1 / 2.0**2,), horizon_seconds=5.0, max_iterations=4,
+            num_inducing=50, gp_steps=50, policy_steps=20, seed=seed,
+        )  # fmt: skip
+    raise ValueError(f"no PILCO-PID problem defined for plant '{plant}'")

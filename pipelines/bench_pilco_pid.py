@@ -1,0 +1,294 @@
+"""The PILCO-PID benchmark flow: PILCO-PID and the Bayesian-optimization baseline per seed on
+one plant, from zero gains; rows, figures (thesis Figs. 14 and 15) and MLflow runs.
+
+Every rollout either method collects is stored in the Parquet store as a dataset
+``<plant>-<method>-seed<k>`` (one experiment per rollout), so it is sysid data too.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import plotly.graph_objects as go
+from plotly.subplots import make_subplots
+from prefect import flow, task
+from prefect.cache_policies import NO_CACHE
+from prefect.task_runners import ThreadPoolTaskRunner
+
+from pipelines.figures import write_html
+from pipelines.tracking import git_commit, use_tracking_store
+from policies.bo_pid import tune_by_bayesian_optimization
+from policies.pilco_pid import PilcoPidConfig, PilcoPidResult, default_config, run_pilco_pid
+from policies.plants import make_plant
+from policies.recording import rollouts_dataset
+from sysid.data import write_dataset
+
+METHODS = ("pilco-pid", "bayes-opt")
+
+
+@dataclass(frozen=True)
+class PidRow:
+    method: str
+    seed: int
+    success: bool
+    iterations: int | None
+    """Policy iterations after the random rollouts up to success (``None``: none)."""
+    rollouts_to_success: int | None
+    interaction_seconds: float
+    """Plant time of all rollouts the method ran."""
+    final_cost: float
+    """Experienced cost per step of the last rollout."""
+    final_gains: dict[str, float]
+    seconds: float
+    """Wall time of the method's run."""
+
+
+def _pilco_row(result: PilcoPidResult, config: PilcoPidConfig, seed: int, seconds: float) -> PidRow:
+    last = result.iterations[-1]
+    n = len(result.iterations)
+    return PidRow(
+        "pilco-pid",
+        seed,
+        result.success,
+        n if result.success else None,
+        config.random_rollouts + n if result.success else None,
+        result.interaction_seconds,
+        last.experienced_cost,
+        dict(zip(config.structure.names, last.theta, strict=True)),
+        seconds,
+    )
+
+
+@task(task_run_name="{method}-{plant}-seed{seed}", cache_policy=NO_CACHE)
+def tune_job(plant: str, method: str, seed: int, store: str, max_iterations: int) -> dict[str, Any]:
+    """One (method, seed): the row, the per-iteration curve and what the figures need."""
+    import time
+
+    config = default_config(plant, seed)
+    config = PilcoPidConfig(**{**asdict_shallow(config), "max_iterations": max_iterations})
+    start = time.perf_counter()
+    if method == "pilco-pid":
+        result = run_pilco_pid(make_plant(plant, seed), config)
+        row = _pilco_row(result, config, seed, time.perf_counter() - start)
+        rollouts = result.rollouts
+        curve = [
+            {"iteration": k + 1, "predicted_cost": it.predicted_cost,
+             "experienced_cost": it.experienced_cost, "success": it.success, "note": it.note}
+            for k, it in enumerate(result.iterations)
+        ]  # fmt: skip
+        bands = [
+            {"iteration": k + 1, "mean": it.prediction.y_mean.tolist(),
+             "std": it.prediction.y_var.sqrt().tolist(), "y": it.rollout.y.tolist(),
+             "dt": float(it.rollout.t[1] - it.rollout.t[0])}
+            for k, it in enumerate(result.iterations)
+        ]  # fmt: skip
+    elif method == "bayes-opt":
+        budget = config.random_rollouts + max_iterations
+        bo = tune_by_bayesian_optimization(make_plant(plant, seed), config, budget=budget)
+        last = bo.evaluations[-1]
+        n = bo.rollouts_to_success
+        row = PidRow(
+            "bayes-opt",
+            seed,
+            n is not None,
+            None,
+            n,
+            bo.interaction_seconds,
+            last.cost,
+            dict(zip(config.structure.names, last.theta, strict=True)),
+            time.perf_counter() - start,
+        )
+        rollouts = [e.rollout for e in bo.evaluations]
+        curve = [
+            {"iteration": k + 1, "experienced_cost": e.cost, "success": e.success}
+            for k, e in enumerate(bo.evaluations)
+        ]
+        bands = []
+    else:
+        raise ValueError(f"unknown method '{method}' (known: {', '.join(METHODS)})")
+    dataset = rollouts_dataset(
+        f"{plant}-{method}-seed{seed}",
+        make_plant(plant, seed),
+        rollouts,
+        (config.history_y, config.history_u),
+        f"{method} rollouts on {plant}, seed {seed}",
+    )
+    write_dataset(dataset, store)
+    return {"row": asdict(row), "curve": curve, "bands": bands, "config": _config_params(config)}
+
+
+def asdict_shallow(config: PilcoPidConfig) -> dict[str, Any]:
+    return {k: getattr(config, k) for k in config.__dataclass_fields__}
+
+
+def _config_params(config: PilcoPidConfig) -> dict[str, str]:
+    params = {k: str(v) for k, v in asdict_shallow(config).items() if k != "structure"}
+    params["structure"] = ",".join(config.structure.names)
+    return params
+
+
+def cost_figure(jobs: list[dict[str, Any]]) -> go.Figure:
+    """Predicted against experienced cost per iteration (thesis Fig. 14), one line per seed."""
+    figure = go.Figure()
+    for job in jobs:
+        if job["row"]["method"] != "pilco-pid":
+            continue
+        k = [c["iteration"] for c in job["curve"]]
+        seed = job["row"]["seed"]
+        figure.add_trace(
+            go.Scatter(
+                x=k,
+                y=[c["predicted_cost"] for c in job["curve"]],
+                name=f"seed {seed} predicted",
+                line={"dash": "dash"},
+            )
+        )
+        figure.add_trace(
+            go.Scatter(
+                x=k,
+                y=[c["experienced_cost"] for c in job["curve"]],
+                name=f"seed {seed} experienced",
+            )
+        )
+    figure.update_layout(
+        title="PILCO-PID: expected cost per step, predicted and experienced",
+        xaxis_title="iteration",
+        yaxis_title="cost per step",
+        template="plotly_white",
+    )
+    return figure
+
+
+def band_figure(job: dict[str, Any], outputs: list[str]) -> go.Figure:
+    """Predicted band (mean +/- 2 std) against the rollout for the first, middle and final
+    iteration (thesis Fig. 15)."""
+    bands = job["bands"]
+    picks = sorted({0, len(bands) // 2, len(bands) - 1})
+    titles = [f"iteration {bands[p]['iteration']}: {o}" for p in picks for o in outputs]
+    figure = make_subplots(rows=len(picks), cols=len(outputs), subplot_titles=titles)
+    for row, p in enumerate(picks, start=1):
+        band = bands[p]
+        mean, std, y = np.array(band["mean"]), np.array(band["std"]), np.array(band["y"])
+        t_pred = band["dt"] * np.arange(len(mean))
+        t_roll = band["dt"] * np.arange(len(y))
+        for col in range(len(outputs)):
+            show = row == 1 and col == 0
+            figure.add_trace(
+                go.Scatter(
+                    x=t_pred, y=mean[:, col] + 2 * std[:, col], line={"width": 0}, showlegend=False
+                ),
+                row=row,
+                col=col + 1,
+            )
+            figure.add_trace(
+                go.Scatter(
+                    x=t_pred,
+                    y=mean[:, col] - 2 * std[:, col],
+                    fill="tonexty",
+                    line={"width": 0},
+                    name="predicted +/- 2 std",
+                    showlegend=show,
+                ),
+                row=row,
+                col=col + 1,
+            )
+            figure.add_trace(
+                go.Scatter(
+                    x=t_roll, y=y[:, col], name="rollout", showlegend=show, line={"color": "black"}
+                ),
+                row=row,
+                col=col + 1,
+            )
+    figure.update_layout(
+        title=f"PILCO-PID seed {job['row']['seed']}",
+        template="plotly_white",
+        height=300 * len(picks),
+    )
+    return figure
+
+
+def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per method: successes, and mean/std of rollouts to success and interaction seconds
+    over the successful seeds."""
+    out = []
+    for method in dict.fromkeys(r["method"] for r in rows):
+        group = [r for r in rows if r["method"] == method]
+        ok = [r for r in group if r["success"]]
+        entry: dict[str, Any] = {"method": method, "seeds": len(group), "successes": len(ok)}
+        for key in ("rollouts_to_success", "interaction_seconds"):
+            values = np.array([r[key] for r in ok], dtype=float)
+            entry[f"{key}_mean"] = float(values.mean()) if len(ok) else None
+            entry[f"{key}_std"] = float(values.std()) if len(ok) else None
+        out.append(entry)
+    return out
+
+
+@flow(name="bench-pilco-pid", task_runner=ThreadPoolTaskRunner(max_workers=1))
+def bench_pilco_pid(
+    plant: str, seeds: list[int], out_json: str, store: str, methods: list[str],
+    max_iterations: int = 8,
+) -> dict[str, Any]:  # fmt: skip
+    """Run every (method, seed), write ``out_json`` and ``<stem>-figures/``, track in MLflow."""
+    import mlflow
+
+    out = Path(out_json)
+    experiment = use_tracking_store()
+    jobs = [
+        tune_job.submit(plant, method, seed, store, max_iterations)
+        for method in methods
+        for seed in seeds
+    ]
+    results = [job.result() for job in jobs]
+    rows = [r["row"] for r in results]
+    summary = summarize(rows)
+    result = {
+        "rows": rows,
+        "summary": summary,
+        "curves": [r["curve"] for r in results],
+        "config": {"plant": plant, "seeds": seeds, "methods": methods},
+    }
+    figure_dir = out.parent / f"{out.stem}-figures"
+    outputs = [s.name for s in make_plant(plant).outputs]
+    figures = {"cost.html": cost_figure(results)}
+    pilco = [r for r in results if r["row"]["method"] == "pilco-pid" and r["bands"]]
+    if pilco:
+        figures["prediction.html"] = band_figure(pilco[0], outputs)
+    for name, figure in figures.items():
+        write_html(figure, figure_dir / name)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    tmp.replace(out)
+    with mlflow.start_run(
+        experiment_id=experiment, run_name=f"bench-pilco-pid-{out.stem}"
+    ) as parent:
+        mlflow.log_params({"plant": plant, "seeds": json.dumps(seeds), "git_commit": git_commit()})
+        for job in results:
+            row = job["row"]
+            with mlflow.start_run(
+                experiment_id=experiment, run_name=f"{plant}-{row['method']}-seed{row['seed']}",
+                nested=True, parent_run_id=parent.info.run_id,
+                tags={"plant": plant, "method": row["method"]},
+            ):  # fmt: skip
+                mlflow.log_params(job["config"] | {"method": row["method"]})
+                for c in job["curve"]:
+                    scores = {
+                        k: float(c[k]) for k in ("predicted_cost", "experienced_cost") if k in c
+                    }
+                    mlflow.log_metrics(scores, step=c["iteration"])
+                final = {
+                    "success": float(row["success"]),
+                    "interaction_seconds": row["interaction_seconds"],
+                    "final_cost": row["final_cost"],
+                }
+                if row["rollouts_to_success"] is not None:
+                    final["rollouts_to_success"] = float(row["rollouts_to_success"])
+                mlflow.log_metrics(final)
+        mlflow.log_artifact(str(out))
+        for name, figure in figures.items():  # plotly.js from its CDN inside MLflow's viewer
+            mlflow.log_text(figure.to_html(include_plotlyjs="cdn"), f"figures/{name}")
+    return result

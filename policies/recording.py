@@ -1,0 +1,43 @@
+"""Rollouts as sysid data: every episode a policy run collects becomes an Experiment of a
+dataset in the Parquet store, so PILCO-PID's interaction data is benchmark data too."""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+from policies.plants.base import Plant, Rollout
+from sysid.data import Channel, Dataset, Experiment, Protocol, Provenance
+
+
+def rollouts_dataset(
+    name: str, plant: Plant, rollouts: list[Rollout], history: tuple[int, int], description: str
+) -> Dataset:
+    """One training experiment per rollout (``rollout-000``, ...), the plant's channels and
+    period, the model's history as the protocol."""
+    inputs = tuple(Channel(s.name, "input", s.unit) for s in plant.inputs)
+    outputs = tuple(Channel(s.name, "output", s.unit) for s in plant.outputs)
+    experiments = []
+    for k, r in enumerate(rollouts):
+        digest = hashlib.sha256(np.ascontiguousarray(np.hstack([r.u, r.y])).tobytes()).hexdigest()
+        experiments.append(
+            Experiment(
+                name=f"rollout-{k:03d}",
+                t=r.t,
+                u=r.u,
+                y=r.y,
+                inputs=inputs,
+                outputs=outputs,
+                dt=float(r.t[1] - r.t[0]) if len(r.t) > 1 else plant.dt,
+                split="train",
+                provenance=Provenance(f"{plant.name} rollout {k} ({description})", digest),
+            )
+        )
+    return Dataset(
+        name=name,
+        experiments=tuple(experiments),
+        protocol=Protocol(history_u=history[1], history_y=history[0]),
+        description=description,
+        info={"plant": plant.name},
+    )
