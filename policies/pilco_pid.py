@@ -96,6 +96,19 @@ class HeldPlant:
         return y, False
 
 
+@dataclass(frozen=True)
+class DynamicsModel:
+    """The change ``y_{t+1} - y_t = W r + b + f(r)``: least squares plus a GP on its residual."""
+
+    posterior: GPPosterior
+    linear: Tensor
+    """``W``, ``(Dy, D)``."""
+    bias: Tensor
+    """``b``, ``(Dy,)``."""
+    jitter: float
+    """Relative jitter the GP's factorization needed."""
+
+
 @dataclass
 class Iteration:
     """One policy iteration."""
@@ -122,7 +135,7 @@ class PilcoPidResult:
 
     rollouts: list[Rollout] = field(default_factory=list)
     iterations: list[Iteration] = field(default_factory=list)
-    posterior: GPPosterior | None = None
+    model: DynamicsModel | None = None
 
     @property
     def interaction_seconds(self) -> float:
@@ -133,9 +146,12 @@ class PilcoPidResult:
         return bool(self.iterations) and self.iterations[-1].success
 
 
-def fit_dynamics(rollouts: list[Rollout], config: PilcoPidConfig) -> tuple[GPPosterior, float]:
-    """GP-NARX on output differences from every rollout; returns the posterior in physical
-    units and the jitter it needed."""
+def fit_dynamics(rollouts: list[Rollout], config: PilcoPidConfig) -> DynamicsModel:
+    """GP-NARX on output differences from every rollout, in physical units.
+
+    The linear part first: an SE GP with zero mean explains the near-linear bulk of the
+    dynamics poorly and then calls the small effect of a command on the next change noise
+    (it gave commands lengthscales of 30 standard deviations on cartpole-lag)."""
     pairs = [
         regressors(torch.as_tensor(r.u), torch.as_tensor(r.y), config.history_u, config.history_y)
         for r in rollouts
@@ -145,7 +161,11 @@ def fit_dynamics(rollouts: list[Rollout], config: PilcoPidConfig) -> tuple[GPPos
         raise ValueError("no rollout is longer than the model's history")
     x = torch.cat([p[0] for p in pairs])
     dy = rollouts[0].y.shape[1]
-    delta = torch.cat([p[1] for p in pairs]) - x[:, :dy]
+    change = torch.cat([p[1] for p in pairs]) - x[:, :dy]
+    design = torch.cat([x, torch.ones(x.shape[0], 1, dtype=F64)], 1)
+    ridge = 1e-8 * x.shape[0] * torch.eye(design.shape[1], dtype=F64)
+    coef = torch.linalg.solve(design.T @ design + ridge, design.T @ change)  # (D + 1, Dy)
+    delta = change - design @ coef
     x_scale = x.std(0).clamp_min(1e-9)
     d_scale = delta.std(0).clamp_min(1e-9)
     xs, ds = x / x_scale, delta / d_scale
@@ -158,15 +178,19 @@ def fit_dynamics(rollouts: list[Rollout], config: PilcoPidConfig) -> tuple[GPPos
         detached = GPPosterior(
             **{k: getattr(posterior, k).detach() for k in GPPosterior.__dataclass_fields__}
         )
-    return detached.rescaled(x_scale, d_scale), gp.last_jitter
+    return DynamicsModel(
+        detached.rescaled(x_scale, d_scale), coef[:-1].T.contiguous(), coef[-1], gp.last_jitter
+    )
 
 
 def closed_loop_setup(
-    posterior: GPPosterior, plant: HeldPlant, config: PilcoPidConfig
+    model: DynamicsModel, plant: HeldPlant, config: PilcoPidConfig
 ) -> ClosedLoopSetup:
     return ClosedLoopSetup(
-        posterior=posterior,
-        noise=posterior.noise,
+        posterior=model.posterior,
+        noise=model.posterior.noise,
+        linear=model.linear,
+        bias=model.bias,
         history_y=config.history_y,
         history_u=config.history_u,
         structure=config.structure,
@@ -300,9 +324,9 @@ def run_pilco_pid(
     steps = round(config.horizon_seconds / held.dt)
     goal = torch.zeros(steps, len(config.error_index), dtype=F64)
     for k in range(config.max_iterations):
-        posterior, jitter = fit_dynamics(result.rollouts, config)
-        result.posterior = posterior
-        setup = closed_loop_setup(posterior, held, config)
+        model = fit_dynamics(result.rollouts, config)
+        result.model = model
+        setup = closed_loop_setup(model, held, config)
         start = _start(result.rollouts, config)
         gains, predicted, note = optimize_gains(setup, gains, start, goal, config.policy_steps)
         with torch.no_grad():
@@ -318,7 +342,7 @@ def run_pilco_pid(
             success=settled(rollout, config, goal[-1].numpy()),
             prediction=prediction,
             rollout=rollout,
-            jitter=jitter,
+            jitter=model.jitter,
             note=note,
         )
         result.iterations.append(iteration)

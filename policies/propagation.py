@@ -13,7 +13,9 @@ the moment-matching gain ``V`` (``Cov[w, y] = Cov[w, r] V``) without approximati
 moment matching itself. The expected saturating cost (eq. 55) of ``(e_{t+1}, u_t)`` is summed
 along the horizon. Everything is differentiable in the gains.
 
-The GP models the change ``y_{t+1} - y_t`` (thesis Sec. 4.3.1, "GP setup").
+The model of the change ``y_{t+1} - y_t`` (thesis Sec. 4.3.1, "GP setup") is an optional
+linear part ``W r + b`` plus the GP: at a Gaussian regressor both have exact moments and the
+linear part's covariances with everything follow from the same joint.
 
 Shapes: ``Dy`` outputs, ``Du`` commands, ``De`` controlled outputs (``error_index``),
 ``H`` horizon steps.
@@ -51,6 +53,10 @@ class ClosedLoopSetup:
     """``Q`` on the errors, ``(De, De)``."""
     command_weight: Tensor
     """``R`` on the commands, ``(Du, Du)``."""
+    linear: Tensor | None = None
+    """``W`` of a linear part ``W r + b`` of the change, ``(Dy, D)`` (``None``: none)."""
+    bias: Tensor | None = None
+    """``b``, ``(Dy,)``."""
 
     @property
     def output_dim(self) -> int:
@@ -149,11 +155,15 @@ def predict(
         r_mean, r_cov = regressor @ joint_mean, regressor @ joint_cov @ regressor.T
         mm = moment_match(setup.posterior, r_mean[None], (r_cov + r_cov.T)[None] / 2)
         cross = joint_cov @ regressor.T @ mm.input_gain[0]  # Cov((s, u), delta)
-        # y_{t+1} = y_t + delta + noise
+        # y_{t+1} = y_t + W r + b + f(r) + noise: y_t is the linear map of the joint
         y_t = torch.zeros(dy, n + du, dtype=f64)
         y_t[:, :dy] = torch.eye(dy, dtype=f64)
+        if setup.linear is not None:
+            y_t = y_t + setup.linear @ regressor
         cov_joint_y = joint_cov @ y_t.T + cross  # Cov((s, u), y_{t+1})
         y_mean = y_t @ joint_mean + mm.mean[0]
+        if setup.bias is not None:
+            y_mean = y_mean + setup.bias
         y_cov = y_t @ joint_cov @ y_t.T + cross.T @ y_t.T + y_t @ cross + mm.cov[0]
         y_cov = (y_cov + y_cov.T) / 2 + torch.diag(setup.noise)
         # the full joint (s, u_t, y_{t+1}) and the next state from it

@@ -50,9 +50,9 @@ def test_a_non_finite_cost_keeps_the_best_finite_gains(monkeypatch: pytest.Monke
         return out
 
     rollouts = run_pilco_pid(make_plant("double-integrator", seed=2), CONFIG).rollouts[:4]
-    posterior, _ = loop.fit_dynamics(rollouts, CONFIG)
+    model = loop.fit_dynamics(rollouts, CONFIG)
     held = HeldPlant(make_plant("double-integrator"), 1)
-    setup = closed_loop_setup(posterior, held, CONFIG)
+    setup = closed_loop_setup(model, held, CONFIG)
     start = loop._start(rollouts, CONFIG)
     goal = torch.zeros(50, 1, dtype=torch.float64)
     monkeypatch.setattr(loop, "predict", flaky)
