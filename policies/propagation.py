@@ -94,6 +94,7 @@ def predict(
     u_window: Tensor,
     goal: Tensor,
     window_var: Tensor | None = None,
+    max_var: float = 1e4,
 ) -> ClosedLoopPrediction:
     """Closed-loop moments over ``H = goal.shape[0]`` steps.
 
@@ -105,6 +106,8 @@ def predict(
         goal: desired controlled outputs per step, ``(H, De)`` (``goal[0]`` now).
         window_var: variance of the measured outputs in the window, ``(Dy,)`` (default: the
             sensor noise).
+        max_var: a state variance beyond which the prediction counts as lost: later steps
+            cost 1 and their moments are reported as ``inf``.
 
     Returns:
         Predicted outputs, commands and the expected cost per step.
@@ -201,6 +204,19 @@ def predict(
         y_vars.append(y_cov.diagonal())
         u_means.append(u_mean)
         u_vars.append(u_cov.diagonal())
+        if not (torch.isfinite(cov).all() and cov.diagonal().max() < max_var):
+            # lost: every later step costs 1 (the saturating cost's limit) instead of
+            # overflowing the moments of an unstable closed loop into NaN
+            done = len(costs)
+            lost = torch.ones((), dtype=f64)
+            costs += [lost] * (goal.shape[0] - done)
+            lost_y = torch.full((dy,), float("inf"), dtype=f64)
+            lost_u = torch.full((du,), float("inf"), dtype=f64)
+            y_means += [lost_y] * (goal.shape[0] - done)
+            y_vars += [lost_y] * (goal.shape[0] - done)
+            u_means += [lost_u] * (goal.shape[0] - done)
+            u_vars += [lost_u] * (goal.shape[0] - done)
+            break
     return ClosedLoopPrediction(
         torch.stack(y_means), torch.stack(y_vars), torch.stack(u_means), torch.stack(u_vars),
         torch.stack(costs),

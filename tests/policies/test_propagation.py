@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -97,3 +99,19 @@ def test_wrong_windows_are_refused() -> None:
             _setup(noise, posterior), torch.zeros(5, dtype=F64), torch.zeros(3, 2, dtype=F64),
             torch.zeros(1, 1, dtype=F64), torch.zeros(5, 2, dtype=F64),
         )  # fmt: skip
+
+
+def test_a_diverging_prediction_costs_one_instead_of_nan() -> None:
+    _, posterior = _fitted_posterior(0)
+    setup = _setup(torch.full((2,), 1e-4, dtype=F64), posterior)
+    growth = torch.zeros(2, 6, dtype=F64)
+    growth[:, :2] = 0.5 * torch.eye(2, dtype=F64)  # y_{t+1} = 1.5 y_t + ...: unstable
+    unstable = dataclasses.replace(setup, linear=growth)
+    theta = torch.zeros(5, dtype=F64, requires_grad=True)
+    y_window = torch.zeros(2, 2, dtype=F64)
+    out = predict(unstable, theta, y_window, torch.zeros(1, 1, dtype=F64),
+                  torch.zeros(400, 2, dtype=F64), max_var=1.0)  # fmt: skip
+    assert torch.isfinite(out.cost).all() and float(out.cost[-1]) == 1.0
+    assert torch.isinf(out.y_mean[-1]).all()  # reported lost, not NaN
+    out.cost.sum().backward()
+    assert theta.grad is not None and torch.isfinite(theta.grad).all()
