@@ -1,6 +1,7 @@
 """The model-free baseline: Bayesian optimization of the same gains directly on plant rollouts
 (BoTorch: a GP on the experienced cost, log expected improvement), with the budget counted
-as in PILCO-PID: every rollout, its interaction seconds, success as :func:`settled`."""
+as in PILCO-PID: every rollout, its interaction seconds, and the same success criterion
+(:func:`policies.pilco_pid.succeeded`)."""
 
 from __future__ import annotations
 
@@ -15,8 +16,8 @@ from policies.pilco_pid import (
     PilcoPidConfig,
     gain_scale,
     rollout_cost,
-    settled,
     squashed,
+    succeeded,
 )
 from policies.plants.base import Plant, Rollout, run_episode
 
@@ -97,7 +98,7 @@ def tune_by_bayesian_optimization(
         evaluation = Evaluation(
             theta.tolist(),
             rollout_cost(rollout, config, steps),
-            settled(rollout, config, goal),
+            succeeded(rollout, config, goal),
             rollout,
         )
         result.evaluations.append(evaluation)

@@ -4,7 +4,8 @@ Random rollouts with white-noise commands, then per iteration: fit the GP on eve
 so far (output differences, standardized data, FITC type-II maximum likelihood), optimize
 the gains by L-BFGS on the expected saturating cost of the moment-matched closed loop
 (:mod:`policies.propagation`), run them on the plant, add the rollout; stop when an episode
-runs its full length without hitting a safety limit and ends settled at the goal.
+runs its full length without hitting a safety limit (and, where configured, ends settled at
+the goal).
 
 The controller runs every ``hold`` plant periods (the model's period, 25 Hz on
 ``cartpole-lag``'s 100 Hz): the command is held, the last measurement of the interval
@@ -69,6 +70,9 @@ class PilcoPidConfig:
     num_inducing: int = 100
     gp_steps: int = 100
     policy_steps: int = 30
+    success: str = "balanced"
+    """``balanced``: the episode ran its full length within the safety limits (the thesis'
+    criterion); ``settled``: also ended at the goal (:func:`settled`)."""
     seed: int = 0
 
 
@@ -120,7 +124,7 @@ class Iteration:
     """Mean cost per step of the rollout over the horizon (steps after a fall cost 1)."""
     rollout_seconds: float
     success: bool
-    """See :func:`settled`."""
+    """See :func:`succeeded`."""
     prediction: ClosedLoopPrediction
     rollout: Rollout
     jitter: float
@@ -291,6 +295,13 @@ def rollout_cost(rollout: Rollout, config: PilcoPidConfig, steps: int) -> float:
     return float(np.mean(values))
 
 
+def succeeded(rollout: Rollout, config: PilcoPidConfig, goal: NDArray[np.float64]) -> bool:
+    """The configured success criterion (``config.success``)."""
+    if config.success == "balanced":
+        return not rollout.terminated
+    return settled(rollout, config, goal)
+
+
 def settled(rollout: Rollout, config: PilcoPidConfig, goal: NDArray[np.float64]) -> bool:
     """The episode ran its full length and its last tenth stayed within the cost's widths
     ``1/sqrt(Q)`` of the goal (RMS per controlled output): balanced, not merely bounded."""
@@ -339,7 +350,7 @@ def run_pilco_pid(
             predicted_cost=predicted,
             experienced_cost=rollout_cost(rollout, config, steps),
             rollout_seconds=rollout.seconds,
-            success=settled(rollout, config, goal[-1].numpy()),
+            success=succeeded(rollout, config, goal[-1].numpy()),
             prediction=prediction,
             rollout=rollout,
             jitter=model.jitter,
@@ -373,6 +384,6 @@ def default_config(plant: str, seed: int = 0) -> PilcoPidConfig:
         pd = PIDStructure(1, 1, (("Kp", 0, 0), ("Kd", 0, 2)))
         return PilcoPidConfig(
             pd, (0,), (1 / 0.5**2,), (1 / 2.0**2,), horizon_seconds=5.0, max_iterations=4,
-            num_inducing=50, gp_steps=50, policy_steps=20, seed=seed,
+            num_inducing=50, gp_steps=50, policy_steps=20, success="settled", seed=seed,
         )  # fmt: skip
     raise ValueError(f"no PILCO-PID problem defined for plant '{plant}'")

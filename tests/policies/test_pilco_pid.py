@@ -6,21 +6,16 @@ import numpy as np
 import pytest
 import torch
 
-from policies.pid import PIDStructure
 from policies.pilco_pid import (
     HeldPlant,
-    PilcoPidConfig,
     closed_loop_setup,
+    default_config,
     optimize_gains,
     run_pilco_pid,
 )
 from policies.plants import make_plant
 
-PD = PIDStructure(1, 1, (("Kp", 0, 0), ("Kd", 0, 2)))
-CONFIG = PilcoPidConfig(
-    PD, (0,), (1 / 0.5**2,), (1 / 2.0**2,), horizon_seconds=5.0, max_iterations=4,
-    num_inducing=50, gp_steps=50, policy_steps=20, seed=1,
-)  # fmt: skip
+CONFIG = default_config("double-integrator", seed=1)
 
 
 def test_the_loop_stabilizes_a_double_integrator_from_zero_gains() -> None:
