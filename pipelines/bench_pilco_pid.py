@@ -20,8 +20,10 @@ from prefect.cache_policies import NO_CACHE
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from pipelines.figures import write_html
+from pipelines.policy_registry import register_iteration
 from pipelines.tracking import git_commit, use_tracking_store
 from policies.bo_pid import tune_by_bayesian_optimization
+from policies.persistence import SavedDynamics, SavedPolicy
 from policies.pilco_pid import PilcoPidConfig, PilcoPidResult, default_config, run_pilco_pid
 from policies.plants import make_plant
 from policies.recording import rollouts_dataset
@@ -80,6 +82,7 @@ def tune_job(plant: str, method: str, seed: int, store: str, max_iterations: int
              "experienced_cost": it.experienced_cost, "success": it.success, "note": it.note}
             for k, it in enumerate(result.iterations)
         ]  # fmt: skip
+        hand_over = hand_over_models(plant, seed, config, result)
         bands = [
             {"iteration": k + 1, "mean": it.prediction.y_mean.tolist(),
              "std": it.prediction.y_var.sqrt().tolist(), "y": it.rollout.y.tolist(),
@@ -108,6 +111,7 @@ def tune_job(plant: str, method: str, seed: int, store: str, max_iterations: int
             for k, e in enumerate(bo.evaluations)
         ]
         bands = []
+        hand_over = []
     else:
         raise ValueError(f"unknown method '{method}' (known: {', '.join(METHODS)})")
     dataset = rollouts_dataset(
@@ -118,7 +122,31 @@ def tune_job(plant: str, method: str, seed: int, store: str, max_iterations: int
         f"{method} rollouts on {plant}, seed {seed}",
     )
     write_dataset(dataset, store)
-    return {"row": asdict(row), "curve": curve, "bands": bands, "config": _config_params(config)}
+    return {
+        "row": asdict(row), "curve": curve, "bands": bands, "config": _config_params(config),
+        "hand_over": hand_over,
+    }  # fmt: skip
+
+
+def hand_over_models(
+    plant: str, seed: int, config: PilcoPidConfig, result: PilcoPidResult
+) -> list[tuple[SavedDynamics, SavedPolicy, float]]:
+    """Each iteration's dynamics model and controller, ready to register."""
+    held_dt = make_plant(plant, seed).dt * config.hold
+    layout = {
+        "plant": plant, "history_y": config.history_y, "history_u": config.history_u,
+        "hold": config.hold, "dt": held_dt, "rollouts_dataset": f"{plant}-pilco-pid-seed{seed}",
+    }  # fmt: skip
+    limit = make_plant(plant, seed).command_limit
+    out = []
+    for it in result.iterations:
+        if it.model is None:
+            continue
+        policy = SavedPolicy(
+            config.structure, np.array(it.theta), held_dt, config.error_index, limit
+        )
+        out.append((SavedDynamics(it.model, layout), policy, it.experienced_cost))
+    return out
 
 
 def asdict_shallow(config: PilcoPidConfig) -> dict[str, Any]:
@@ -273,7 +301,7 @@ def bench_pilco_pid(
                 experiment_id=experiment, run_name=f"{plant}-{row['method']}-seed{row['seed']}",
                 nested=True, parent_run_id=parent.info.run_id,
                 tags={"plant": plant, "method": row["method"]},
-            ):  # fmt: skip
+            ) as child:  # fmt: skip
                 mlflow.log_params(job["config"] | {"method": row["method"]})
                 for c in job["curve"]:
                     scores = {
@@ -288,6 +316,11 @@ def bench_pilco_pid(
                 if row["rollouts_to_success"] is not None:
                     final["rollouts_to_success"] = float(row["rollouts_to_success"])
                 mlflow.log_metrics(final)
+                for k, (dynamics, policy, cost) in enumerate(job["hand_over"], start=1):
+                    registered = register_iteration(
+                        make_plant(plant), dynamics, policy, cost, child.info.run_id, k
+                    )
+                    mlflow.set_tags({f"registered.{n}.{k}": v for n, (v, _) in registered.items()})
         mlflow.log_artifact(str(out))
         for name, figure in figures.items():  # plotly.js from its CDN inside MLflow's viewer
             mlflow.log_text(figure.to_html(include_plotlyjs="cdn"), f"figures/{name}")

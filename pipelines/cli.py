@@ -335,6 +335,43 @@ def bench_pilco_pid_command(
     console.print(f"wrote {json_path} and figures; runs in MLflow", soft_wrap=True)
 
 
+@app.command("tune-pid")
+def tune_pid_command(
+    model_uri: Annotated[
+        str,
+        typer.Option(
+            help="A registered dynamics model, e.g. models:/cartpole-lag-gp-narx@champion."
+        ),
+    ],
+    plant: Annotated[
+        str, typer.Option(help="The plant the model was trained on.")
+    ] = "cartpole-lag",
+    iterations: Annotated[int, typer.Option(help="Policy iterations.")] = 8,
+    seed: Annotated[int, typer.Option(help="Seeds the plant and the GP.")] = 0,
+    store: StoreOption = DEFAULT_STORE,
+) -> None:
+    """PILCO-PID from a registered dynamics model and the rollouts it was trained on (no
+    random rollouts); registers each iteration's models."""
+    from policies.plants import PLANTS
+
+    if plant not in PLANTS:
+        raise typer.BadParameter(f"unknown plant '{plant}' (known: {', '.join(PLANTS)})")
+    _check_tracking()
+    apply_prefect_defaults()
+    from pipelines.tune_pid import tune_pid
+
+    try:
+        outcome = tune_pid(plant, model_uri, str(store), iterations, seed)
+    except (ValueError, DataError) as error:
+        _fail(error)
+    console.print(
+        f"{'balanced' if outcome['success'] else 'not balanced'} after {outcome['iterations']} "
+        f"iteration(s), {outcome['interaction_seconds']:.1f} s on the plant; gains "
+        f"{ {k: round(v, 4) for k, v in outcome['final_gains'].items()} }",
+        highlight=False,
+    )
+
+
 models_app = typer.Typer(help="Dynamics models in the MLflow registry.", no_args_is_help=True)
 app.add_typer(models_app, name="models")
 

@@ -1,10 +1,10 @@
-"""The MLflow "model from code" of a Deft dynamics model (see :mod:`pipelines.registry`).
+"""The MLflow "model from code" of every Deft model (see :mod:`pipelines.registry`).
 
 MLflow copies this file into every logged model and runs it on load.
 """
 
 from mlflow.models import set_model
 
-from pipelines.registry import DynamicsModel
+from pipelines.registry import DeftModel
 
-set_model(DynamicsModel())
+set_model(DeftModel())

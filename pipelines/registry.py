@@ -34,14 +34,27 @@ def registered_name(dataset: str, model: str) -> str:
     return f"{dataset}-{model}"
 
 
-class DynamicsModel(PythonModel):
-    """A trained dynamics model behind MLflow's pyfunc interface (free simulation)."""
+class DeftModel(PythonModel):
+    """Every Deft model behind MLflow's pyfunc interface; the artifact's name says which:
+    ``model`` a sysid dynamics model (free simulation, above), ``policy`` a tuned PID and
+    ``pilco_dynamics`` a PILCO-PID dynamics model (:mod:`pipelines.policy_registry`)."""
 
     def __init__(self) -> None:
-        self.trained: TrainedModel | None = None
+        self.predictor: Any = None
 
     def load_context(self, context: PythonModelContext) -> None:
-        self.trained = load_model(context.artifacts["model"])
+        from pipelines import policy_registry
+
+        artifacts = context.artifacts
+        if "model" in artifacts:
+            trained = load_model(artifacts["model"])
+            self.predictor = lambda frame: predict_frame(trained, frame)
+        elif "policy" in artifacts:
+            self.predictor = policy_registry.policy_predictor(artifacts["policy"])
+        elif "pilco_dynamics" in artifacts:
+            self.predictor = policy_registry.dynamics_predictor(artifacts["pilco_dynamics"])
+        else:
+            raise ValueError(f"no Deft artifact among {sorted(artifacts)}")
 
     def predict(
         self,
@@ -49,9 +62,10 @@ class DynamicsModel(PythonModel):
         model_input: pd.DataFrame,
         params: dict[str, Any] | None = None,
     ) -> pd.DataFrame:
-        if self.trained is None:
-            raise RuntimeError("DynamicsModel.predict before load_context")
-        return predict_frame(self.trained, model_input)
+        if self.predictor is None:
+            raise RuntimeError("DeftModel.predict before load_context")
+        frame: pd.DataFrame = self.predictor(model_input)
+        return frame
 
 
 def predict_frame(trained: TrainedModel, frame: pd.DataFrame) -> pd.DataFrame:
@@ -100,24 +114,32 @@ def signature(spec: ModelSpec) -> Any:
 
 def log_pyfunc(model_folder: Path, spec: ModelSpec) -> str:
     """Log the saved model folder as a pyfunc model of the active run; returns its URI."""
+    return log_deft_model("model", model_folder, signature(spec))
+
+
+def log_deft_model(kind: str, folder: Path, model_signature: Any, name: str = "model") -> str:
+    """Log a saved folder as the ``kind`` artifact of a :class:`DeftModel`; returns its URI."""
     import mlflow
 
     with warnings.catch_warnings():
         # the signature documents the input; an example would make MLflow run a prediction
         warnings.filterwarnings("ignore", message=".*An input example was not provided")
         info = mlflow.pyfunc.log_model(
-            name="model",
+            name=name,
             python_model=str(PYFUNC_CODE),
-            artifacts={"model": str(model_folder)},
-            signature=signature(spec),
+            artifacts={kind: str(folder)},
+            signature=model_signature,
             # the package itself; naming it skips MLflow's slow requirement inference
             pip_requirements=["deft"],
         )
     return str(info.model_uri)
 
 
-def register(model_uri: str, name: str, rmse: float | None, run_id: str) -> tuple[str, bool]:
-    """Register a logged model; move ``champion`` to it when its RMSE beats the champion's.
+def register(
+    model_uri: str, name: str, rmse: float | None, run_id: str, score: str = RMSE_TAG
+) -> tuple[str, bool]:
+    """Register a logged model; move ``champion`` to it when its ``score`` (lower is better;
+    the test RMSE for dynamics models) beats the champion's.
 
     Call only after the model's artifacts are logged: a version is then never left pointing
     at missing files, even when the process dies right here.
@@ -129,13 +151,13 @@ def register(model_uri: str, name: str, rmse: float | None, run_id: str) -> tupl
     from mlflow.exceptions import MlflowException
 
     client = mlflow.MlflowClient()
-    tags = {"run_id": run_id} | ({RMSE_TAG: repr(rmse)} if rmse is not None else {})
+    tags = {"run_id": run_id} | ({score: repr(rmse)} if rmse is not None else {})
     version = mlflow.register_model(model_uri, name, tags=tags)
     if rmse is None:  # a diverged model is registered for inspection, never champion
         return str(version.version), False
     try:
         champion = client.get_model_version_by_alias(name, CHAMPION)
-        best = float(champion.tags.get(RMSE_TAG, "inf"))
+        best = float(champion.tags.get(score, "inf"))
     except MlflowException:  # no champion yet
         best = float("inf")
     if rmse < best:

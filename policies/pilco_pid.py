@@ -129,6 +129,8 @@ class Iteration:
     rollout: Rollout
     jitter: float
     """Relative jitter the GP's factorization needed (reported, never silent)."""
+    model: DynamicsModel | None = None
+    """The dynamics model the gains were optimized on."""
     note: str | None = None
     """Why the policy search stopped early, if it did (a non-finite cost, say)."""
 
@@ -312,16 +314,41 @@ def settled(rollout: Rollout, config: PilcoPidConfig, goal: NDArray[np.float64])
     return bool(np.all(np.sqrt((tail**2).mean(0)) < width))
 
 
+def check_problem(plant: Plant, config: PilcoPidConfig) -> None:
+    """Raises ``ValueError`` when the gain structure or the controlled outputs do not fit."""
+    structure = config.structure
+    if structure.num_inputs != len(plant.inputs):
+        raise ValueError(
+            f"gain structure {structure.names} drives {structure.num_inputs} command(s); "
+            f"plant '{plant.name}' has {len(plant.inputs)}"
+        )
+    if len(config.error_index) != structure.num_errors or any(
+        not 0 <= k < len(plant.outputs) for k in config.error_index
+    ):
+        raise ValueError(
+            f"gain structure {structure.names} controls {structure.num_errors} error(s) on "
+            f"outputs {config.error_index}; plant '{plant.name}' measures "
+            f"{[s.name for s in plant.outputs]}"
+        )
+
+
 def run_pilco_pid(
     plant: Plant,
     config: PilcoPidConfig,
     *,
     theta: NDArray[np.float64] | None = None,
     rollouts: list[Rollout] | None = None,
+    model: DynamicsModel | None = None,
     callback: Callable[[int, Iteration], None] | None = None,
 ) -> PilcoPidResult:
     """Alg. 2 from zero gains (or ``theta``), starting with random rollouts unless earlier
-    ``rollouts`` are given."""
+    ``rollouts`` are given; with ``model`` the first iteration optimizes on it (a registered
+    model trained on those rollouts) instead of fitting one.
+
+    Raises:
+        ValueError: when the gain structure does not fit the plant.
+    """
+    check_problem(plant, config)
     held = HeldPlant(plant, config.hold)
     rng = np.random.default_rng(config.seed)
     result = PilcoPidResult(rollouts=list(rollouts or []))
@@ -334,8 +361,9 @@ def run_pilco_pid(
         gains = torch.as_tensor(theta, dtype=F64)
     steps = round(config.horizon_seconds / held.dt)
     goal = torch.zeros(steps, len(config.error_index), dtype=F64)
+    given = model
     for k in range(config.max_iterations):
-        model = fit_dynamics(result.rollouts, config)
+        model = given if k == 0 and given is not None else fit_dynamics(result.rollouts, config)
         result.model = model
         setup = closed_loop_setup(model, held, config)
         start = _start(result.rollouts, config)
@@ -354,6 +382,7 @@ def run_pilco_pid(
             prediction=prediction,
             rollout=rollout,
             jitter=model.jitter,
+            model=model,
             note=note,
         )
         result.iterations.append(iteration)

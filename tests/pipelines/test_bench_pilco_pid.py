@@ -35,3 +35,50 @@ def test_benchmark_rows_figures_store_and_runs(tmp_path: Path, own_tracking_stor
     )
     assert sorted(runs["tags.method"]) == ["bayes-opt", "pilco-pid"]
     assert runs["metrics.interaction_seconds"].notna().all()
+
+
+def test_registered_models_hand_over_to_tune_pid_in_a_fresh_process(
+    tmp_path: Path, own_tracking_store: str
+) -> None:
+    import os
+    import subprocess
+    import sys
+
+    import mlflow
+    import numpy as np
+    import pandas as pd
+
+    store = tmp_path / "store"
+    bench_pilco_pid(
+        "double-integrator", [2], str(tmp_path / "p.json"), str(store), ["pilco-pid"], 4
+    )
+    client = mlflow.MlflowClient()
+    for name in ("double-integrator-gp-narx", "double-integrator-pid"):
+        assert client.get_model_version_by_alias(name, "champion")
+    policy = mlflow.pyfunc.load_model("models:/double-integrator-pid@champion")
+    commands = policy.predict(pd.DataFrame({"y.position": np.linspace(1.0, 0.5, 10)}))
+    assert list(commands.columns) == ["u.acceleration"] and np.isfinite(commands.to_numpy()).all()
+    assert np.abs(commands.to_numpy()).max() <= 2.0  # squashed to the command limit
+    command = [
+        sys.executable, "-m", "pipelines.cli", "tune-pid", "--plant", "double-integrator",
+        "--model-uri", "models:/double-integrator-gp-narx@champion", "--iterations", "2",
+        "--store", str(store),
+    ]  # fmt: skip
+    tuned = subprocess.run(
+        command, capture_output=True, text=True, timeout=600, env=os.environ.copy()
+    )
+    assert tuned.returncode == 0, tuned.stdout + tuned.stderr
+    assert "balanced after" in tuned.stdout or "not balanced" in tuned.stdout
+    runs = mlflow.search_runs(filter_string="attributes.run_name = 'tune-pid-double-integrator'",
+                              search_all_experiments=True)  # fmt: skip
+    assert len(runs) == 1 and runs["params.earlier_rollouts"][0] != "0"
+    missing = subprocess.run(
+        [*command[:7], "models:/no-such-model@champion", "--store", str(store)],
+        capture_output=True, text=True, timeout=300, env=os.environ.copy(),
+    )  # fmt: skip
+    assert missing.returncode == 1 and "no-such-model" in missing.stdout + missing.stderr
+    plant = subprocess.run(
+        [sys.executable, "-m", "pipelines.cli", "tune-pid", "--plant", "moon-lander",
+         "--model-uri", "models:/x@champion"], capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert plant.returncode == 2 and "unknown plant 'moon-lander'" in plant.stdout + plant.stderr

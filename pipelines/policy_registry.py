@@ -1,0 +1,150 @@
+"""PILCO-PID's hand-over through MLflow: each iteration's dynamics model and the tuned PID
+as pyfunc models (:class:`pipelines.registry.DeftModel`), registered as
+``<plant>-gp-narx`` and ``<plant>-pid``; ``champion`` follows the lowest experienced cost.
+
+Pyfunc of a policy: one row per controller period with the measured outputs ``y.<name>``
+(and optionally the goals ``goal.<name>`` of the controlled ones) -> the squashed commands
+``u.<name>`` of a PID started fresh at the first row.
+
+Pyfunc of a dynamics model: one row per period of a recorded trajectory (``u.*``, ``y.*``)
+-> the one-step prediction ``mean.y.*``, ``std.y.*`` of the next outputs from each row's
+history (the first ``L - 1`` rows, without a history, are NaN).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+
+from pipelines.registry import log_deft_model, register
+from policies.persistence import (
+    SavedDynamics,
+    SavedPolicy,
+    load_dynamics,
+    load_policy,
+    save_dynamics,
+    save_policy,
+)
+from policies.plants.base import Plant
+from sysid.simulate import regressors
+
+COST_TAG = "experienced_cost"
+
+
+def _columns(plant_outputs: list[str], prefix: str) -> list[str]:
+    return [f"{prefix}.{name}" for name in plant_outputs]
+
+
+def policy_predictor(folder: str) -> Callable[[pd.DataFrame], pd.DataFrame]:
+    policy = load_policy(folder)
+    outputs = policy_outputs(folder)
+
+    def predict(frame: pd.DataFrame) -> pd.DataFrame:
+        y_cols = _columns(outputs["outputs"], "y")
+        if missing := [c for c in y_cols if c not in frame]:
+            raise ValueError(f"policy input lacks columns {missing}")
+        controlled = [outputs["outputs"][k] for k in policy.error_index]
+        goal_cols = _columns(controlled, "goal")
+        goal = frame[goal_cols].to_numpy() if all(c in frame for c in goal_cols) else None
+        y = frame[y_cols].to_numpy(np.float64)
+        goals = goal if goal is not None else np.zeros((len(y), len(controlled)))
+        u = policy.commands(y, goals)
+        return pd.DataFrame(u, columns=_columns(outputs["inputs"], "u"), index=frame.index)
+
+    return predict
+
+
+def policy_outputs(folder: str | Path) -> dict[str, list[str]]:
+    import json
+
+    channels: dict[str, list[str]] = json.loads((Path(folder) / "channels.json").read_text())
+    return channels
+
+
+def dynamics_predictor(folder: str) -> Callable[[pd.DataFrame], pd.DataFrame]:
+    saved = load_dynamics(folder)
+    layout = saved.layout
+
+    def predict(frame: pd.DataFrame) -> pd.DataFrame:
+        u_cols, y_cols = _columns(layout["inputs"], "u"), _columns(layout["outputs"], "y")
+        if missing := [c for c in u_cols + y_cols if c not in frame]:
+            raise ValueError(f"dynamics input lacks columns {missing}")
+        u = torch.as_tensor(frame[u_cols].to_numpy(np.float64))
+        y = torch.as_tensor(frame[y_cols].to_numpy(np.float64))
+        hy, hu = layout["history_y"], layout["history_u"]
+        lag = max(hy, hu)
+        # regressors predict y_t from rows < t: append a dummy row to predict after the last
+        x, _ = regressors(torch.cat([u, u[-1:]]), torch.cat([y, y[-1:]]), hu, hy)
+        model = saved.model
+        with torch.no_grad():
+            mean, var = model.posterior.predict(x)
+        dy = y.shape[1]
+        mean = x[:, :dy] + x @ model.linear.T + model.bias + mean
+        std = (var + model.posterior.noise).sqrt()
+        pad = np.full((lag - 1, dy), np.nan)
+        columns = {
+            f"mean.{c}": np.concatenate([pad[:, k], mean[:, k].numpy()])
+            for k, c in enumerate(y_cols)
+        }
+        columns |= {
+            f"std.{c}": np.concatenate([pad[:, k], std[:, k].numpy()]) for k, c in enumerate(y_cols)
+        }
+        return pd.DataFrame(columns, index=frame.index)
+
+    return predict
+
+
+def _signature(inputs: list[str], outputs: list[str], optional: tuple[str, ...] = ()) -> Any:
+    from mlflow.models import ModelSignature
+    from mlflow.types import ColSpec, Schema, TensorSpec
+
+    cols: list[ColSpec | TensorSpec] = [ColSpec("double", c) for c in inputs]
+    cols += [ColSpec("double", c, required=False) for c in optional]
+    outs: list[ColSpec | TensorSpec] = [ColSpec("double", c) for c in outputs]
+    return ModelSignature(inputs=Schema(cols), outputs=Schema(outs))
+
+
+def register_iteration(
+    plant: Plant,
+    dynamics: SavedDynamics,
+    policy: SavedPolicy,
+    experienced_cost: float,
+    run_id: str,
+    iteration: int,
+) -> dict[str, tuple[str, bool]]:
+    """Log and register one iteration's dynamics model and controller (in the active run).
+
+    Returns:
+        Registered name -> (version, became champion).
+    """
+    import json
+
+    inputs, outputs = [s.name for s in plant.inputs], [s.name for s in plant.outputs]
+    layout = dynamics.layout | {"inputs": inputs, "outputs": outputs}
+    registered = {}
+    with tempfile.TemporaryDirectory(prefix="deft-pid-") as folder:
+        tmp = Path(folder)
+        dyn_folder = save_dynamics(SavedDynamics(dynamics.model, layout), tmp / "dynamics")
+        y_cols, u_cols = _columns(outputs, "y"), _columns(inputs, "u")
+        dyn_sig = _signature(u_cols + y_cols, [f"{k}.{c}" for k in ("mean", "std") for c in y_cols])
+        dyn_uri = log_deft_model(
+            "pilco_dynamics", dyn_folder, dyn_sig, name=f"dynamics-iteration-{iteration}"
+        )
+        pol_folder = save_policy(policy, tmp / "policy")
+        (pol_folder / "channels.json").write_text(
+            json.dumps({"inputs": inputs, "outputs": outputs})
+        )
+        controlled = [outputs[k] for k in policy.error_index]
+        pol_sig = _signature(y_cols, u_cols, tuple(_columns(controlled, "goal")))
+        pol_uri = log_deft_model(
+            "policy", pol_folder, pol_sig, name=f"policy-iteration-{iteration}"
+        )
+        for name, uri in ((f"{plant.name}-gp-narx", dyn_uri), (f"{plant.name}-pid", pol_uri)):
+            registered[name] = register(uri, name, experienced_cost, run_id, score=COST_TAG)
+    return registered

@@ -1,0 +1,108 @@
+"""The ``tune-pid`` flow: PILCO-PID started from a registered dynamics model.
+
+The model's layout names the Parquet dataset of the rollouts it was trained on; those are
+the loop's data, so no random rollouts are run. New rollouts are stored as the dataset
+``<plant>-tune-pid-<run>``; each iteration's models are registered as in the benchmark.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from prefect import flow
+
+from pipelines.policy_registry import register_iteration
+from pipelines.tracking import git_commit, use_tracking_store
+from policies.persistence import SavedDynamics, SavedPolicy, load_dynamics
+from policies.pilco_pid import PilcoPidConfig, default_config, run_pilco_pid
+from policies.plants import make_plant
+from policies.plants.base import Rollout
+from policies.recording import rollouts_dataset
+from sysid.data import read_dataset, write_dataset
+
+
+def load_registered_dynamics(model_uri: str) -> SavedDynamics:
+    """Download a registered PILCO-PID dynamics model.
+
+    Raises:
+        ValueError: when the URI names no model, or a model that is not one.
+    """
+    import mlflow
+    from mlflow.exceptions import MlflowException
+
+    try:
+        local = Path(mlflow.artifacts.download_artifacts(artifact_uri=model_uri))
+    except (MlflowException, OSError) as error:
+        raise ValueError(f"model URI '{model_uri}': {str(error).splitlines()[0]}") from None
+    try:
+        flavor = yaml.safe_load((local / "MLmodel").read_text())["flavors"]["python_function"]
+        folder = local / flavor["artifacts"]["pilco_dynamics"]["path"]
+    except (OSError, KeyError, TypeError, yaml.YAMLError):
+        raise ValueError(f"model URI '{model_uri}' is not a PILCO-PID dynamics model") from None
+    return load_dynamics(folder)
+
+
+def stored_rollouts(store: str, name: str) -> list[Rollout]:
+    """The rollouts of a dataset written by the benchmark (one experiment each)."""
+    dataset = read_dataset(store, name)
+    return [Rollout(e.t, e.u, e.y, terminated=False) for e in dataset.experiments]
+
+
+@flow(name="tune-pid")
+def tune_pid(
+    plant: str, model_uri: str, store: str, max_iterations: int = 8, seed: int = 0
+) -> dict[str, Any]:
+    """Optimize, run and refit from the registered model; returns the outcome."""
+    import mlflow
+
+    saved = load_registered_dynamics(model_uri)
+    if saved.layout.get("plant") != plant:
+        raise ValueError(
+            f"model '{model_uri}' was trained on plant '{saved.layout.get('plant')}', not '{plant}'"
+        )
+    base = default_config(plant, seed)
+    fields = {k: getattr(base, k) for k in base.__dataclass_fields__}
+    config = PilcoPidConfig(
+        **fields | {"history_y": saved.layout["history_y"], "history_u": saved.layout["history_u"],
+                    "hold": saved.layout["hold"], "max_iterations": max_iterations}
+    )  # fmt: skip
+    earlier = stored_rollouts(store, saved.layout["rollouts_dataset"])
+    experiment = use_tracking_store()
+    target = make_plant(plant, seed)
+    with mlflow.start_run(experiment_id=experiment, run_name=f"tune-pid-{plant}") as run:
+        mlflow.log_params({"plant": plant, "model_uri": model_uri, "git_commit": git_commit(),
+                           "earlier_rollouts": len(earlier)})  # fmt: skip
+        result = run_pilco_pid(target, config, rollouts=earlier, model=saved.model)
+        name = f"{plant}-tune-pid-{run.info.run_id[:8]}"
+        new = result.rollouts[len(earlier) :]
+        layout = saved.layout | {"rollouts_dataset": name}
+        write_dataset(
+            rollouts_dataset(name, target, result.rollouts, (config.history_y, config.history_u),
+                             f"tune-pid rollouts on {plant} from {model_uri}"),
+            store,
+        )  # fmt: skip
+        for k, it in enumerate(result.iterations, start=1):
+            mlflow.log_metrics(
+                {"predicted_cost": it.predicted_cost, "experienced_cost": it.experienced_cost},
+                step=k,
+            )
+            if it.model is not None:
+                policy = SavedPolicy(
+                    config.structure, np.array(it.theta), target.dt * config.hold,
+                    config.error_index, target.command_limit,
+                )  # fmt: skip
+                register_iteration(
+                    target, SavedDynamics(it.model, layout), policy, it.experienced_cost,
+                    run.info.run_id, k,
+                )  # fmt: skip
+        seconds = float(sum(r.seconds for r in new))
+        gains = dict(zip(config.structure.names, result.iterations[-1].theta, strict=True))
+        outcome = {
+            "success": result.success, "iterations": len(result.iterations),
+            "new_rollouts": len(new), "interaction_seconds": seconds, "final_gains": gains,
+        }  # fmt: skip
+        mlflow.log_metrics({"success": float(result.success), "interaction_seconds": seconds})
+    return outcome

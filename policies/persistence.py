@@ -1,0 +1,162 @@
+"""PILCO-PID's dynamics models and tuned controllers on disk: JSON specs and safetensors,
+never a pickle (what the MLflow hand-over logs and registers)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from policies.pid import PIDController, PIDStructure
+from policies.pilco_pid import DynamicsModel
+from sysid.gp import GPPosterior
+
+DYNAMICS_FORMAT = "deft-pilco-dynamics/1"
+POLICY_FORMAT = "deft-pid-policy/1"
+
+
+def _atomic_folder(final: Path, write: Any) -> Path:
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.with_name(f".tmp-{final.name}-{uuid.uuid4().hex[:8]}")
+    tmp.mkdir()
+    try:
+        write(tmp)
+        if final.exists():
+            shutil.rmtree(final)
+        os.rename(tmp, final)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return final
+
+
+def _read_spec(path: Path, expected: str) -> dict[str, Any]:
+    try:
+        spec: dict[str, Any] = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise ValueError(f"{path}: unreadable spec: {error}") from error
+    if spec.get("format") != expected:
+        raise ValueError(f"{path}: not a {expected} spec")
+    return spec
+
+
+@dataclass(frozen=True)
+class SavedDynamics:
+    """A dynamics model with the layout it was trained for."""
+
+    model: DynamicsModel
+    layout: dict[str, Any]
+    """``plant``, ``history_y``, ``history_u``, ``hold``, ``dt``, ``rollouts_dataset``."""
+
+
+def save_dynamics(saved: SavedDynamics, directory: str | Path) -> Path:
+    """``spec.json`` (layout, jitter) and ``weights.safetensors`` (posterior, W, b)."""
+
+    def write(tmp: Path) -> None:
+        tensors = {
+            f"posterior.{k}": getattr(saved.model.posterior, k).detach().clone().contiguous()
+            for k in GPPosterior.__dataclass_fields__
+        }
+        tensors |= {"linear": saved.model.linear.contiguous(), "bias": saved.model.bias}
+        save_file(tensors, str(tmp / "weights.safetensors"))
+        spec = {"format": DYNAMICS_FORMAT, "layout": saved.layout, "jitter": saved.model.jitter}
+        (tmp / "spec.json").write_text(json.dumps(spec, indent=2))
+
+    return _atomic_folder(Path(directory), write)
+
+
+def load_dynamics(directory: str | Path) -> SavedDynamics:
+    """Raises ``ValueError`` naming the file when it is missing or corrupt."""
+    directory = Path(directory)
+    spec = _read_spec(directory / "spec.json", DYNAMICS_FORMAT)
+    weights = directory / "weights.safetensors"
+    try:
+        tensors = load_file(str(weights))
+        posterior = GPPosterior(
+            **{k: tensors[f"posterior.{k}"] for k in GPPosterior.__dataclass_fields__}
+        )
+        model = DynamicsModel(posterior, tensors["linear"], tensors["bias"], spec["jitter"])
+    except (OSError, SafetensorError, KeyError) as error:
+        raise ValueError(f"{weights}: unreadable weights: {error}") from error
+    return SavedDynamics(model, spec["layout"])
+
+
+@dataclass(frozen=True)
+class SavedPolicy:
+    """A tuned PID: structure, gains and where it runs."""
+
+    structure: PIDStructure
+    theta: NDArray[np.float64]
+    dt: float
+    error_index: tuple[int, ...]
+    limit: NDArray[np.float64]
+    """Command limits of the sine squashing."""
+
+    def controller(self) -> PIDController:
+        return PIDController(self.structure, self.theta, self.dt, self.error_index)
+
+    def commands(self, y: NDArray[np.float64], goal: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Squashed commands ``(T, Du)`` of a fresh controller fed measurements ``(T, Dy)``
+        and goals ``(T, De)``, one row per controller period."""
+        controller = PIDController(
+            self.structure,
+            self.theta,
+            self.dt,
+            self.error_index,
+            goal=lambda t: goal[round(t / self.dt)],
+        )
+        return np.array(
+            [
+                self.limit * np.sin(controller(k * self.dt, row) / self.limit)
+                for k, row in enumerate(y)
+            ]
+        )
+
+
+def save_policy(policy: SavedPolicy, directory: str | Path) -> Path:
+    """``policy.json``: the gain structure, the gains, period, controlled outputs, limits."""
+
+    def write(tmp: Path) -> None:
+        spec = {
+            "format": POLICY_FORMAT,
+            "structure": {
+                "num_inputs": policy.structure.num_inputs,
+                "num_errors": policy.structure.num_errors,
+                "entries": [list(e) for e in policy.structure.entries],
+            },
+            "theta": [float(v) for v in policy.theta],
+            "dt": policy.dt,
+            "error_index": list(policy.error_index),
+            "limit": [float(v) for v in policy.limit],
+        }
+        (tmp / "policy.json").write_text(json.dumps(spec, indent=2))
+
+    return _atomic_folder(Path(directory), write)
+
+
+def load_policy(directory: str | Path) -> SavedPolicy:
+    path = Path(directory) / "policy.json"
+    spec = _read_spec(path, POLICY_FORMAT)
+    try:
+        s = spec["structure"]
+        structure = PIDStructure(
+            s["num_inputs"],
+            s["num_errors"],
+            tuple((str(n), int(r), int(c)) for n, r, c in s["entries"]),
+        )
+        theta = np.array(spec["theta"], dtype=np.float64)
+        structure.gain_matrix(torch.as_tensor(theta))  # the gains fit the structure
+        return SavedPolicy(
+            structure, theta, float(spec["dt"]), tuple(spec["error_index"]), np.array(spec["limit"])
+        )
+    except (KeyError, TypeError, ValueError) as error:
+        raise ValueError(f"{path}: {error}") from error
