@@ -4,9 +4,6 @@ never a pickle (what the MLflow hand-over logs and registers)."""
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,23 +17,10 @@ from safetensors.torch import load_file, save_file
 from policies.pid import PIDController, PIDStructure
 from policies.pilco_pid import DynamicsModel
 from sysid.gp import GPPosterior
+from sysid.persistence import write_folder
 
 DYNAMICS_FORMAT = "deft-pilco-dynamics/1"
 POLICY_FORMAT = "deft-pid-policy/1"
-
-
-def _atomic_folder(final: Path, write: Any) -> Path:
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.with_name(f".tmp-{final.name}-{uuid.uuid4().hex[:8]}")
-    tmp.mkdir()
-    try:
-        write(tmp)
-        if final.exists():
-            shutil.rmtree(final)
-        os.rename(tmp, final)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return final
 
 
 def _read_spec(path: Path, expected: str) -> dict[str, Any]:
@@ -71,7 +55,7 @@ def save_dynamics(saved: SavedDynamics, directory: str | Path) -> Path:
         spec = {"format": DYNAMICS_FORMAT, "layout": saved.layout, "jitter": saved.model.jitter}
         (tmp / "spec.json").write_text(json.dumps(spec, indent=2))
 
-    return _atomic_folder(Path(directory), write)
+    return write_folder(Path(directory), write)
 
 
 def load_dynamics(directory: str | Path) -> SavedDynamics:
@@ -140,7 +124,7 @@ def save_policy(policy: SavedPolicy, directory: str | Path) -> Path:
         }
         (tmp / "policy.json").write_text(json.dumps(spec, indent=2))
 
-    return _atomic_folder(Path(directory), write)
+    return write_folder(Path(directory), write)
 
 
 def load_policy(directory: str | Path) -> SavedPolicy:

@@ -12,6 +12,7 @@ import json
 import os
 import shutil
 import uuid
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -122,26 +123,35 @@ class TrainedModel:
         return simulate_in_units(self.model, self.spec.normalization, u, y_init)
 
 
-def save_model(trained: TrainedModel, directory: str | Path) -> Path:
-    """Write ``spec.json`` and ``weights.safetensors`` to ``directory`` atomically."""
-    final = Path(directory)
+def write_folder(final: str | Path, write: Callable[[Path], None]) -> Path:
+    """Fill a fresh folder with ``write(tmp)`` beside ``final``, then swap it in by rename: a
+    crash leaves the old folder or the new one, never a half-written one."""
+    final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = final.with_name(f".tmp-{final.name}-{uuid.uuid4().hex[:8]}")
     tmp.mkdir()
     try:
-        spec = {"format": FORMAT, **asdict(trained.spec)}
-        (tmp / SPEC_FILE).write_text(json.dumps(spec, indent=2))
-        # clones: safetensors refuses tensors that share storage (tied layers)
-        tensors = {
-            k: v.detach().clone().contiguous() for k, v in trained.model.state_tensors().items()
-        }
-        save_file(tensors, str(tmp / WEIGHTS_FILE))
+        write(tmp)
         if final.exists():
             shutil.rmtree(final)
         os.rename(tmp, final)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return final
+
+
+def save_model(trained: TrainedModel, directory: str | Path) -> Path:
+    """Write ``spec.json`` and ``weights.safetensors`` to ``directory`` atomically."""
+
+    def write(tmp: Path) -> None:
+        spec = {"format": FORMAT, **asdict(trained.spec)}
+        (tmp / SPEC_FILE).write_text(json.dumps(spec, indent=2))
+        # clones: safetensors refuses tensors that share storage (tied layers)
+        state = trained.model.state_tensors()
+        tensors = {k: v.detach().clone().contiguous() for k, v in state.items()}
+        save_file(tensors, str(tmp / WEIGHTS_FILE))
+
+    return write_folder(directory, write)
 
 
 def load_model(directory: str | Path) -> TrainedModel:

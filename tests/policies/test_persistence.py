@@ -1,0 +1,66 @@
+"""Controllers and PILCO-PID dynamics round-trip through JSON and safetensors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from policies.persistence import (
+    SavedDynamics,
+    SavedPolicy,
+    load_dynamics,
+    load_policy,
+    save_dynamics,
+    save_policy,
+)
+from policies.pid import cartpole_structure
+from policies.pilco_pid import DynamicsModel
+from sysid.gp import GPPosterior
+
+F64 = torch.float64
+
+
+def test_policy_round_trip_gives_the_same_commands(tmp_path: Path) -> None:
+    policy = SavedPolicy(
+        cartpole_structure(),
+        np.array([-2.0, 0.1, -3.0, -40.0, -7.0]),
+        0.04,
+        (0, 1),
+        np.array([3.0]),
+    )
+    loaded = load_policy(save_policy(policy, tmp_path / "p"))
+    y = np.random.default_rng(0).normal(0, 0.01, (20, 2))
+    goal = np.zeros((20, 2))
+    np.testing.assert_array_equal(loaded.commands(y, goal), policy.commands(y, goal))
+    assert np.abs(loaded.commands(y * 100, goal)).max() <= 3.0
+
+
+def test_dynamics_round_trip_and_corrupt_files(tmp_path: Path) -> None:
+    g = torch.Generator().manual_seed(0)
+    posterior = GPPosterior(
+        inducing=torch.randn(4, 3, generator=g, dtype=F64),
+        beta=torch.randn(2, 4, generator=g, dtype=F64),
+        precision=torch.eye(4, dtype=F64).expand(2, 4, 4).clone(),
+        lengthscale=torch.ones(2, 3, dtype=F64),
+        variance=torch.ones(2, dtype=F64),
+        noise=torch.full((2,), 0.01, dtype=F64),
+    )
+    model = DynamicsModel(
+        posterior, torch.randn(2, 3, generator=g, dtype=F64), torch.zeros(2, dtype=F64), 1e-6
+    )
+    folder = save_dynamics(SavedDynamics(model, {"plant": "p", "history_y": 1}), tmp_path / "d")
+    loaded = load_dynamics(folder)
+    assert loaded.layout == {"plant": "p", "history_y": 1}
+    torch.testing.assert_close(loaded.model.linear, model.linear)
+    x = torch.randn(5, 3, generator=g, dtype=F64)
+    torch.testing.assert_close(loaded.model.posterior.predict(x)[0], posterior.predict(x)[0])
+    (folder / "weights.safetensors").write_bytes(b"junk")
+    with pytest.raises(ValueError, match=r"weights\.safetensors: unreadable"):
+        load_dynamics(folder)
+    (tmp_path / "p").mkdir()
+    (tmp_path / "p" / "policy.json").write_text('{"format": "deft-pid-policy/1", "theta": [1]}')
+    with pytest.raises(ValueError, match=r"policy\.json"):
+        load_policy(tmp_path / "p")
