@@ -7,6 +7,7 @@ Every rollout either method collects is stored in the Parquet store as a dataset
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -71,7 +72,7 @@ def tune_job(plant: str, method: str, seed: int, store: str, max_iterations: int
     import time
 
     config = default_config(plant, seed)
-    config = PilcoPidConfig(**{**asdict_shallow(config), "max_iterations": max_iterations})
+    config = dataclasses.replace(config, max_iterations=max_iterations)
     start = time.perf_counter()
     if method == "pilco-pid":
         result = run_pilco_pid(make_plant(plant, seed), config)
@@ -149,12 +150,11 @@ def hand_over_models(
     return out
 
 
-def asdict_shallow(config: PilcoPidConfig) -> dict[str, Any]:
-    return {k: getattr(config, k) for k in config.__dataclass_fields__}
-
-
 def _config_params(config: PilcoPidConfig) -> dict[str, str]:
-    params = {k: str(v) for k, v in asdict_shallow(config).items() if k != "structure"}
+    fields = {
+        k: getattr(config, k) for k in config.__dataclass_fields__
+    }  # shallow: keep the structure
+    params = {k: str(v) for k, v in fields.items() if k != "structure"}
     params["structure"] = ",".join(config.structure.names)
     return params
 

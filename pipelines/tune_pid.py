@@ -7,6 +7,7 @@ the loop's data, so no random rollouts are run. New rollouts are stored as the d
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +18,7 @@ from prefect import flow
 from pipelines.policy_registry import register_iteration
 from pipelines.tracking import git_commit, use_tracking_store
 from policies.persistence import SavedDynamics, SavedPolicy, load_dynamics
-from policies.pilco_pid import PilcoPidConfig, default_config, run_pilco_pid
+from policies.pilco_pid import default_config, run_pilco_pid
 from policies.plants import make_plant
 from policies.plants.base import Rollout
 from policies.recording import rollouts_dataset
@@ -63,11 +64,10 @@ def tune_pid(
         raise ValueError(
             f"model '{model_uri}' was trained on plant '{saved.layout.get('plant')}', not '{plant}'"
         )
-    base = default_config(plant, seed)
-    fields = {k: getattr(base, k) for k in base.__dataclass_fields__}
-    config = PilcoPidConfig(
-        **fields | {"history_y": saved.layout["history_y"], "history_u": saved.layout["history_u"],
-                    "hold": saved.layout["hold"], "max_iterations": max_iterations}
+    layout = saved.layout
+    config = dataclasses.replace(
+        default_config(plant, seed), history_y=layout["history_y"], history_u=layout["history_u"],
+        hold=layout["hold"], max_iterations=max_iterations,
     )  # fmt: skip
     earlier = stored_rollouts(store, saved.layout["rollouts_dataset"])
     experiment = use_tracking_store()
