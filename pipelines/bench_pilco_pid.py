@@ -141,8 +141,6 @@ def hand_over_models(
     limit = make_plant(plant, seed).command_limit
     out = []
     for it in result.iterations:
-        if it.model is None:
-            continue
         policy = SavedPolicy(
             config.structure, np.array(it.theta), held_dt, config.error_index, limit
         )

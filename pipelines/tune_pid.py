@@ -89,15 +89,14 @@ def tune_pid(
                 {"predicted_cost": it.predicted_cost, "experienced_cost": it.experienced_cost},
                 step=k,
             )
-            if it.model is not None:
-                policy = SavedPolicy(
-                    config.structure, np.array(it.theta), target.dt * config.hold,
-                    config.error_index, target.command_limit,
-                )  # fmt: skip
-                register_iteration(
-                    target, SavedDynamics(it.model, layout), policy, it.experienced_cost,
-                    run.info.run_id, k,
-                )  # fmt: skip
+            policy = SavedPolicy(
+                config.structure, np.array(it.theta), target.dt * config.hold,
+                config.error_index, target.command_limit,
+            )  # fmt: skip
+            register_iteration(
+                target, SavedDynamics(it.model, layout), policy, it.experienced_cost,
+                run.info.run_id, k,
+            )  # fmt: skip
         seconds = float(sum(r.seconds for r in new))
         gains = dict(zip(config.structure.names, result.iterations[-1].theta, strict=True))
         outcome = {

@@ -129,7 +129,7 @@ class Iteration:
     rollout: Rollout
     jitter: float
     """Relative jitter the GP's factorization needed (reported, never silent)."""
-    model: DynamicsModel | None = None
+    model: DynamicsModel
     """The dynamics model the gains were optimized on."""
     note: str | None = None
     """Why the policy search stopped early, if it did (a non-finite cost, say)."""
@@ -141,7 +141,6 @@ class PilcoPidResult:
 
     rollouts: list[Rollout] = field(default_factory=list)
     iterations: list[Iteration] = field(default_factory=list)
-    model: DynamicsModel | None = None
 
     @property
     def interaction_seconds(self) -> float:
@@ -364,7 +363,6 @@ def run_pilco_pid(
     given = model
     for k in range(config.max_iterations):
         model = given if k == 0 and given is not None else fit_dynamics(result.rollouts, config)
-        result.model = model
         setup = closed_loop_setup(model, held, config)
         start = _start(result.rollouts, config)
         gains, predicted, note = optimize_gains(setup, gains, start, goal, config.policy_steps)
