@@ -372,6 +372,115 @@ def tune_pid_command(
     )
 
 
+def _ddopg_seeds(text: str) -> list[int]:
+    """A count N means the first N of the thesis' seeds; a list names them."""
+    from pipelines.bench_ddopg import THESIS_SEEDS
+
+    if "," in text:
+        return parse_seeds(text)
+    try:
+        count = int(text)
+    except ValueError as error:
+        raise typer.BadParameter(f"'{text}' is not a count or a comma-separated list") from error
+    if not 1 <= count <= len(THESIS_SEEDS):
+        raise typer.BadParameter(f"a seed count must be 1..{len(THESIS_SEEDS)}, got {count}")
+    return list(THESIS_SEEDS[:count])
+
+
+@bench_app.command("ddopg")
+def bench_ddopg_command(
+    envs: Annotated[
+        str, typer.Option(help="Comma-separated: cartpole, mountaincar, swimmer, cartpole-lag.")
+    ] = "cartpole",
+    algos: Annotated[
+        str, typer.Option(help="Comma-separated: ddopg, reinforce, ppo, ddopg[key=value,...].")
+    ] = "ddopg,reinforce,ppo",
+    seeds: Annotated[
+        str, typer.Option(help="A count N (the first N thesis seeds) or a list '404,931'.")
+    ] = "10",
+    steps: Annotated[int, typer.Option(help="Environment steps per run.")] = 25_000,
+    ablation: Annotated[
+        str | None,
+        typer.Option(
+            help="nmax, sigma or temperature: the thesis' ablation on cartpole "
+            "(replaces --envs and --algos)."
+        ),
+    ] = None,
+    json_path: Annotated[Path, typer.Option("--json", help="Output JSON file.")] = Path(
+        "bench/ddopg.json"
+    ),
+) -> None:
+    """DD-OPG against REINFORCE and SB3 PPO on the same step budget: steps to a return of 95
+    on cartpole, final returns, learning curves; JSON, markdown, figures, MLflow runs."""
+    from pipelines.bench_ddopg import ABLATIONS, bench_ddopg, check_algorithms, split_algorithms
+    from policies.environments import make_env
+
+    if ablation is not None:
+        if ablation not in ABLATIONS:
+            raise typer.BadParameter(
+                f"unknown ablation '{ablation}' (known: {', '.join(ABLATIONS)})"
+            )
+        env_list, algo_list = ["cartpole"], ABLATIONS[ablation]
+    else:
+        env_list, algo_list = _split_list(envs), split_algorithms(algos)
+    try:
+        for name in env_list:
+            make_env(name)
+        check_algorithms(algo_list)
+    except ValueError as error:
+        raise typer.BadParameter(str(error)) from error
+    if steps < 1:
+        raise typer.BadParameter(f"--steps must be positive, got {steps}")
+    _check_tracking()
+    apply_prefect_defaults()
+    result = bench_ddopg(env_list, algo_list, _ddopg_seeds(seeds), steps, str(json_path))
+    for entry in result["summary"]:
+        extra = (
+            f", steps to 95: median {entry['steps_to_95_median']:.0f} "
+            f"({entry['reached_95']}/{entry['seeds']} reached; the others count as the budget)"
+            if "steps_to_95_median" in entry
+            else ""
+        )
+        console.print(
+            f"{entry['env']} {escape(entry['algo'])}: final return {entry['final_return_mean']:.1f} "
+            f"+/- {entry['final_return_std']:.1f}{extra}",
+            highlight=False,
+        )
+    console.print(f"wrote {json_path}, its .md and figures; runs in MLflow", soft_wrap=True)
+
+
+@app.command("ddopg")
+def ddopg_command(
+    env: Annotated[
+        str, typer.Option(help="cartpole, mountaincar, swimmer or cartpole-lag.")
+    ] = "cartpole",
+    steps: Annotated[int, typer.Option(help="Environment steps to collect.")] = 5_000,
+    seed: Annotated[int, typer.Option(help="Seeds the policy and the environment.")] = 0,
+    resume: Annotated[
+        str | None,
+        typer.Option(help="Continue a registered policy, e.g. models:/cartpole-ddopg@latest."),
+    ] = None,
+) -> None:
+    """Train a DD-OPG policy (or resume a registered one with all its stored trajectories);
+    registers it as <env>-ddopg with the alias latest."""
+    _check_tracking()
+    apply_prefect_defaults()
+    from pipelines.train_ddopg import train_ddopg
+
+    try:
+        outcome = train_ddopg(env, steps, seed, resume)
+    except ValueError as error:
+        _fail(error)
+    console.print(
+        f"{env}: first return {outcome['first_return']:.1f}, final return "
+        f"{outcome['final_return']:.1f} after {outcome['env_steps']} steps "
+        f"({outcome['total_env_steps']} in all, {outcome['trajectories']} trajectories); "
+        f"registered {outcome['registered']}{' (champion)' if outcome['champion'] else ''}",
+        highlight=False,
+        soft_wrap=True,
+    )
+
+
 models_app = typer.Typer(help="Dynamics models in the MLflow registry.", no_args_is_help=True)
 app.add_typer(models_app, name="models")
 

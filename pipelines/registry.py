@@ -37,13 +37,14 @@ def registered_name(dataset: str, model: str) -> str:
 class DeftModel(PythonModel):
     """Every Deft model behind MLflow's pyfunc interface; the artifact's name says which:
     ``model`` a sysid dynamics model (free simulation, above), ``policy`` a tuned PID and
-    ``pilco_dynamics`` a PILCO-PID dynamics model (:mod:`pipelines.policy_registry`)."""
+    ``pilco_dynamics`` a PILCO-PID dynamics model (:mod:`pipelines.policy_registry`),
+    ``ddopg_policy`` a DD-OPG policy (:mod:`pipelines.train_ddopg`)."""
 
     def __init__(self) -> None:
         self.predictor: Any = None
 
     def load_context(self, context: PythonModelContext) -> None:
-        from pipelines import policy_registry
+        from pipelines import policy_registry, train_ddopg
 
         artifacts = context.artifacts
         if "model" in artifacts:
@@ -53,6 +54,8 @@ class DeftModel(PythonModel):
             self.predictor = policy_registry.policy_predictor(artifacts["policy"])
         elif "pilco_dynamics" in artifacts:
             self.predictor = policy_registry.dynamics_predictor(artifacts["pilco_dynamics"])
+        elif "ddopg_policy" in artifacts:
+            self.predictor = train_ddopg.ddopg_predictor(artifacts["ddopg_policy"])
         else:
             raise ValueError(f"no Deft artifact among {sorted(artifacts)}")
 
@@ -135,6 +138,27 @@ def log_deft_model(kind: str, folder: Path, model_signature: Any, name: str = "m
     return str(info.model_uri)
 
 
+def download_deft_artifact(model_uri: str, kind: str, what: str) -> Path:
+    """Download a registered Deft model and return the folder of its ``kind`` artifact.
+
+    Raises:
+        ValueError: when the URI names no model, or a model that is not ``what``.
+    """
+    import mlflow
+    import yaml
+    from mlflow.exceptions import MlflowException
+
+    try:
+        local = Path(mlflow.artifacts.download_artifacts(artifact_uri=model_uri))
+    except (MlflowException, OSError) as error:
+        raise ValueError(f"model URI '{model_uri}': {str(error).splitlines()[0]}") from None
+    try:
+        flavor = yaml.safe_load((local / "MLmodel").read_text())["flavors"]["python_function"]
+        return local / str(flavor["artifacts"][kind]["path"])
+    except (OSError, KeyError, TypeError, yaml.YAMLError):
+        raise ValueError(f"model URI '{model_uri}' is not {what}") from None
+
+
 def register(
     model_uri: str, name: str, rmse: float | None, run_id: str, score: str = RMSE_TAG
 ) -> tuple[str, bool]:
@@ -181,7 +205,8 @@ class ChampionCheck:
 
 
 def champions() -> list[tuple[str, str, float]]:
-    """``(registered model, champion version, its RMSE)`` for every model with a champion."""
+    """``(registered model, champion version, its RMSE)`` for every dynamics model with a
+    champion (policies' champions carry other scores and are left out)."""
     import mlflow
     from mlflow.exceptions import MlflowException
 
@@ -191,6 +216,8 @@ def champions() -> list[tuple[str, str, float]]:
         try:
             version = client.get_model_version_by_alias(registered.name, CHAMPION)
         except MlflowException:
+            continue
+        if RMSE_TAG not in version.tags:
             continue
         found.append((registered.name, str(version.version), float(version.tags[RMSE_TAG])))
     return sorted(found)

@@ -96,11 +96,11 @@ def _redacted(uri: str) -> str:
     return uri
 
 
-def use_tracking_store() -> str:
+def use_tracking_store(experiment_name: str = EXPERIMENT) -> str:
     """Check the configured store, point MLflow at it and make sure the experiment exists.
 
     Returns:
-        The experiment id of :data:`EXPERIMENT`.
+        The experiment id of ``experiment_name`` (default :data:`EXPERIMENT`).
     """
     import mlflow
 
@@ -110,12 +110,12 @@ def use_tracking_store() -> str:
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     logging.getLogger("mlflow").setLevel(logging.WARNING)
     mlflow.set_tracking_uri(uri)
-    experiment = mlflow.get_experiment_by_name(EXPERIMENT)
+    experiment = mlflow.get_experiment_by_name(experiment_name)
     if experiment is not None:
         return str(experiment.experiment_id)
     served = urlparse(uri).scheme in ("http", "https")
     location = None if served else artifact_root()
-    return str(mlflow.create_experiment(EXPERIMENT, artifact_location=location))
+    return str(mlflow.create_experiment(experiment_name, artifact_location=location))
 
 
 def git_commit() -> str:

@@ -8,14 +8,13 @@ the loop's data, so no random rollouts are run. New rollouts are stored as the d
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 from prefect import flow
 
 from pipelines.policy_registry import register_iteration
+from pipelines.registry import download_deft_artifact
 from pipelines.tracking import git_commit, use_tracking_store
 from policies.persistence import SavedDynamics, SavedPolicy, load_dynamics
 from policies.pilco_pid import default_config, run_pilco_pid
@@ -31,19 +30,9 @@ def load_registered_dynamics(model_uri: str) -> SavedDynamics:
     Raises:
         ValueError: when the URI names no model, or a model that is not one.
     """
-    import mlflow
-    from mlflow.exceptions import MlflowException
-
-    try:
-        local = Path(mlflow.artifacts.download_artifacts(artifact_uri=model_uri))
-    except (MlflowException, OSError) as error:
-        raise ValueError(f"model URI '{model_uri}': {str(error).splitlines()[0]}") from None
-    try:
-        flavor = yaml.safe_load((local / "MLmodel").read_text())["flavors"]["python_function"]
-        folder = local / flavor["artifacts"]["pilco_dynamics"]["path"]
-    except (OSError, KeyError, TypeError, yaml.YAMLError):
-        raise ValueError(f"model URI '{model_uri}' is not a PILCO-PID dynamics model") from None
-    return load_dynamics(folder)
+    return load_dynamics(
+        download_deft_artifact(model_uri, "pilco_dynamics", "a PILCO-PID dynamics model")
+    )
 
 
 def stored_rollouts(store: str, name: str) -> list[Rollout]:

@@ -1,0 +1,289 @@
+"""The policy-gradient benchmark flow (thesis Sec. 11.2-11.3): DD-OPG, REINFORCE and SB3 PPO
+per (environment, seed) on the same step budget; rows, learning curves (mean +/- std of the
+return against environment steps, thesis Fig. 31), the ablations of Figs. 32-34, MLflow.
+
+Algorithm names: ``ddopg``, ``reinforce``, ``ppo``; a DD-OPG variant is written
+``ddopg[key=value,...]`` with :class:`~policies.ddopg.DdopgConfig` fields
+(``ddopg[n_max=5,optimizer_steps=1]``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import statistics
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import plotly.graph_objects as go
+import torch
+from prefect import flow, task
+from prefect.cache_policies import NO_CACHE
+from prefect.task_runners import ThreadPoolTaskRunner
+
+from pipelines.figures import write_html
+from pipelines.tracking import git_commit, use_tracking_store
+from policies.ddopg import Ddopg, DdopgConfig, default_config
+from policies.environments import horizon_of, make_env
+from policies.learning_curve import LearningCurve
+from policies.ppo_baseline import train_ppo
+from policies.reinforce import train_reinforce
+
+ALGORITHMS = ("ddopg", "reinforce", "ppo")
+THESIS_SEEDS = (404, 931, 159, 380, 858, 708, 16, 448, 136, 989)
+SUCCESS_RETURN = {"cartpole": 95.0}
+"""Return thresholds for ``steps_to_<threshold>`` (cartpole: the issue's 95 of 100)."""
+ABLATIONS: dict[str, list[str]] = {
+    # Fig. 32: memory N_max, with one gradient step and with full optimization; REINFORCE
+    "nmax": [
+        f"ddopg[n_max={n}{',optimizer_steps=1' if one else ''}]"
+        for n in (5, 20, 50)
+        for one in (True, False)
+    ]
+    + ["reinforce"],
+    "sigma": [f"ddopg[sigma={s}]" for s in (0.25, 0.5, 1.0, 2.0)],  # Fig. 33
+    "temperature": [f"ddopg[temperature={t}]" for t in (0.01, 0.1, 0.5, 2.0)],  # Fig. 34
+}
+
+
+def ddopg_config(algorithm: str, env: str = "cartpole") -> DdopgConfig:
+    """The configuration an algorithm name stands for on ``env`` (``ddopg``: the
+    environment's default, ``ddopg[k=v,...]``: with those changes).
+
+    Raises:
+        ValueError: for an unknown field or a malformed value.
+    """
+    config = default_config(env)
+    if algorithm == "ddopg":
+        return config
+    if not (algorithm.startswith("ddopg[") and algorithm.endswith("]")):
+        raise ValueError(f"unknown algorithm '{algorithm}' (known: {', '.join(ALGORITHMS)})")
+    changes: dict[str, Any] = {}
+    for item in algorithm[6:-1].split(","):
+        key, _, value = item.partition("=")
+        if key not in DdopgConfig.__dataclass_fields__ or key == "hidden":
+            raise ValueError(f"'{algorithm}': DD-OPG has no setting '{key}'")
+        kind = type(getattr(config, key))
+        try:
+            changes[key] = kind(value)
+        except ValueError as error:
+            raise ValueError(f"'{algorithm}': {key}={value!r} is not a {kind.__name__}") from error
+    return dataclasses.replace(config, **changes)
+
+
+def split_algorithms(text: str) -> list[str]:
+    """Split a comma-separated list at the commas outside ``[...]``."""
+    names, depth, current = [], 0, ""
+    for char in text:
+        depth += {"[": 1, "]": -1}.get(char, 0)
+        if char == "," and depth == 0:
+            names.append(current.strip())
+            current = ""
+        else:
+            current += char
+    names.append(current.strip())
+    return [n for n in names if n]
+
+
+def check_algorithms(algorithms: list[str]) -> None:
+    """Raise ``ValueError`` for a name that is neither an algorithm nor a DD-OPG variant."""
+    for a in algorithms:
+        if a not in ALGORITHMS:
+            ddopg_config(a)
+
+
+@dataclass(frozen=True)
+class PolicyGradientRow:
+    env: str
+    algo: str
+    seed: int
+    env_steps: int
+    episodes: int
+    first_return: float
+    """Return of the first episode (DD-OPG: its random initial MLP, deterministic)."""
+    final_return: float
+    """Mean of the last 5 episode returns."""
+    steps_to_95: int | None
+    """Cartpole: steps until the mean of the last 5 returns first reached 95."""
+    seconds: float
+
+
+def train(env_name: str, algorithm: str, seed: int, steps: int) -> LearningCurve:
+    """One run of ``algorithm`` on a fresh ``env_name`` for ``steps`` environment steps."""
+    torch.set_num_threads(1)  # runs are small; one thread each keeps parallel runs fair
+    env = make_env(env_name)
+    if algorithm == "ppo":
+        return train_ppo(env, seed, steps)
+    if algorithm == "reinforce":
+        return train_reinforce(env, seed, steps)
+    agent = Ddopg.fresh(env, ddopg_config(algorithm, env_name), seed)
+    return agent.train(steps)
+
+
+@task(task_run_name="{algorithm}-{env_name}-seed{seed}", cache_policy=NO_CACHE)
+def train_job(env_name: str, algorithm: str, seed: int, steps: int) -> dict[str, Any]:
+    start = time.perf_counter()
+    curve = train(env_name, algorithm, seed, steps)
+    threshold = SUCCESS_RETURN.get(env_name)
+    row = PolicyGradientRow(
+        env=env_name,
+        algo=algorithm,
+        seed=seed,
+        env_steps=curve.steps[-1] if curve.steps else 0,
+        episodes=len(curve.returns),
+        first_return=curve.returns[0] if curve.returns else float("nan"),
+        final_return=float(curve.smoothed()[-1]) if curve.returns else float("nan"),
+        steps_to_95=curve.steps_to(threshold) if threshold is not None else None,
+        seconds=time.perf_counter() - start,
+    )
+    return {"row": asdict(row), "curve": {"steps": curve.steps, "returns": curve.returns}}
+
+
+def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (env, algo): final return mean and std over seeds; for cartpole the median of
+    ``steps_to_95`` (a seed that never reached 95 counts as the step budget) and how many
+    seeds reached it."""
+    out = []
+    for key in dict.fromkeys((r["env"], r["algo"]) for r in rows):
+        group = [r for r in rows if (r["env"], r["algo"]) == key]
+        finals = [r["final_return"] for r in group]
+        entry: dict[str, Any] = {
+            "env": key[0],
+            "algo": key[1],
+            "seeds": len(group),
+            "final_return_mean": float(np.mean(finals)),
+            "final_return_std": float(np.std(finals)),
+        }
+        if key[0] in SUCCESS_RETURN:
+            reached = [r["steps_to_95"] for r in group if r["steps_to_95"] is not None]
+            censored = [r["steps_to_95"] or r["env_steps"] for r in group]
+            entry["reached_95"] = len(reached)
+            entry["steps_to_95_median"] = float(statistics.median(censored))
+            entry["steps_to_95_mean"] = float(np.mean(reached)) if reached else None
+            entry["steps_to_95_std"] = float(np.std(reached)) if reached else None
+        out.append(entry)
+    return out
+
+
+def curve_figure(env_name: str, jobs: list[dict[str, Any]], steps: int) -> go.Figure:
+    """Mean +/- std over seeds of the smoothed return (last 5 episodes) against environment
+    steps, one band per algorithm (thesis Fig. 31)."""
+    grid = np.linspace(0, steps, 101)[1:]
+    figure = go.Figure()
+    for algo in dict.fromkeys(j["row"]["algo"] for j in jobs if j["row"]["env"] == env_name):
+        curves = [
+            LearningCurve(j["curve"]["steps"], j["curve"]["returns"]).value_at(grid)
+            for j in jobs
+            if (j["row"]["env"], j["row"]["algo"]) == (env_name, algo)
+        ]
+        values = np.array(curves)
+        known = ~np.isnan(values).all(axis=0)
+        mean = np.nanmean(values[:, known], axis=0)
+        std = np.nanstd(values[:, known], axis=0)
+        x = grid[known]
+        figure.add_trace(go.Scatter(x=x, y=mean + std, line={"width": 0}, showlegend=False))
+        figure.add_trace(
+            go.Scatter(x=x, y=mean - std, fill="tonexty", line={"width": 0}, showlegend=False)
+        )
+        figure.add_trace(go.Scatter(x=x, y=mean, name=f"{algo} ({len(curves)} seeds)"))
+    figure.update_layout(
+        title=f"{env_name}: return (mean of last 5 episodes), mean +/- std over seeds",
+        xaxis_title="environment steps",
+        yaxis_title="return",
+        template="plotly_white",
+    )
+    return figure
+
+
+def markdown_table(summary: list[dict[str, Any]]) -> str:
+    lines = [
+        "| env | algo | seeds | final return | steps to 95 (median) | reached 95 |",
+        "|---|---|---|---|---|---|",
+    ]
+    for s in summary:
+        median = s.get("steps_to_95_median")
+        lines.append(
+            f"| {s['env']} | {s['algo']} | {s['seeds']} | {s['final_return_mean']:.1f} "
+            f"({s['final_return_std']:.1f}) | {'' if median is None else f'{median:.0f}'} | "
+            f"{s.get('reached_95', '')} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+@flow(name="bench-ddopg", task_runner=ThreadPoolTaskRunner(max_workers=1))
+def bench_ddopg(
+    envs: list[str], algorithms: list[str], seeds: list[int], steps: int, out_json: str,
+) -> dict[str, Any]:  # fmt: skip
+    """Run every (env, algorithm, seed); write ``out_json``, ``<stem>.md`` and
+    ``<stem>-figures/<env>.html``; track a parent run with a nested run per job."""
+    import mlflow
+
+    for name in envs:
+        make_env(name)  # unknown names and bad action spaces fail before any work
+    check_algorithms(algorithms)
+    if steps < 1:
+        raise ValueError(f"the step budget must be positive, got {steps}")
+    out = Path(out_json)
+    experiment = use_tracking_store("deft-policies")
+    jobs = [
+        train_job.submit(env_name, algorithm, seed, steps)
+        for env_name in envs
+        for algorithm in algorithms
+        for seed in seeds
+    ]
+    results = [job.result() for job in jobs]
+    rows = [r["row"] for r in results]
+    summary = summarize(rows)
+    result = {
+        "rows": rows,
+        "summary": summary,
+        "curves": [r["curve"] | {k: r["row"][k] for k in ("env", "algo", "seed")} for r in results],
+        "config": {
+            "envs": envs, "algorithms": algorithms, "seeds": seeds, "steps": steps,
+            "horizons": {e: horizon_of(e) for e in envs},
+            "ddopg": {
+                f"{e}/{a}": asdict(ddopg_config(a, e))
+                for e in envs
+                for a in algorithms
+                if a.startswith("ddopg")
+            },
+        },
+    }  # fmt: skip
+    figure_dir = out.parent / f"{out.stem}-figures"
+    figures = {f"{e}.html": curve_figure(e, results, steps) for e in envs}
+    for name, figure in figures.items():
+        write_html(figure, figure_dir / name)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for path, text in ((out, json.dumps(result, indent=2)), (out.with_suffix(".md"),
+                       markdown_table(summary))):  # fmt: skip
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(text)
+        tmp.replace(path)
+    with mlflow.start_run(experiment_id=experiment, run_name=f"bench-ddopg-{out.stem}") as parent:
+        mlflow.log_params(
+            {"envs": ",".join(envs), "algorithms": ",".join(algorithms),
+             "seeds": json.dumps(seeds), "steps": steps, "git_commit": git_commit()}
+        )  # fmt: skip
+        for job in results:
+            row = job["row"]
+            with mlflow.start_run(
+                experiment_id=experiment, run_name=f"{row['env']}-{row['algo']}-seed{row['seed']}",
+                nested=True, parent_run_id=parent.info.run_id,
+                tags={"env": row["env"], "algo": row["algo"]},
+            ):  # fmt: skip
+                mlflow.log_params({"env": row["env"], "algo": row["algo"], "seed": row["seed"]})
+                curve = job["curve"]
+                for s, r in zip(curve["steps"], curve["returns"], strict=True):
+                    mlflow.log_metric("episode_return", r, step=s)
+                final = {"final_return": row["final_return"], "seconds": row["seconds"]}
+                if row["steps_to_95"] is not None:
+                    final["steps_to_95"] = float(row["steps_to_95"])
+                mlflow.log_metrics(final)
+        mlflow.log_artifact(str(out))
+        mlflow.log_artifact(str(out.with_suffix(".md")))
+        for name, figure in figures.items():
+            mlflow.log_text(figure.to_html(include_plotlyjs="cdn"), f"figures/{name}")
+    return result
