@@ -462,7 +462,7 @@ def ddopg_command(
     ] = None,
 ) -> None:
     """Train a DD-OPG policy (or resume a registered one with all its stored trajectories);
-    registers it as <env>-ddopg with the alias latest."""
+    registers it as <env>-ddopg (models:/<env>-ddopg@latest is the newest version)."""
     _check_tracking()
     apply_prefect_defaults()
     from pipelines.train_ddopg import train_ddopg

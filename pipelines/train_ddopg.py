@@ -1,8 +1,9 @@
 """The ``ddopg`` flow: train a DD-OPG policy on one environment, or resume a registered one
 with all its stored off-policy trajectories; log the run and register the learner.
 
-Registered as ``<env>-ddopg``; every new version gets the alias ``latest``, and
-``champion`` follows the highest final return (mean of the last 5 episodes).
+Registered as ``<env>-ddopg``: ``models:/<env>-ddopg@latest`` is the newest version (MLflow
+resolves the reserved alias itself), ``champion`` follows the highest final return (mean of
+the last 5 episodes).
 
 Pyfunc of a DD-OPG policy: one row per state with the observation columns ``obs.<k>`` ->
 the deterministic actions ``action.<k>``.
@@ -27,7 +28,6 @@ from policies.ddopg_persistence import SavedDdopg, load_ddopg, save_ddopg
 from policies.environments import horizon_of, make_env
 from policies.mlp_policy import actions
 
-LATEST = "latest"
 SCORE_TAG = "negative_return"
 """Registry score (lower is better): minus the final return."""
 
@@ -43,7 +43,7 @@ def ddopg_predictor(folder: str) -> Callable[[pd.DataFrame], pd.DataFrame]:
     def predict(frame: pd.DataFrame) -> pd.DataFrame:
         if missing := [c for c in columns if c not in frame]:
             raise ValueError(f"policy input lacks columns {missing}")
-        states = torch.as_tensor(frame[columns].to_numpy(np.float64))
+        states = torch.tensor(frame[columns].to_numpy(np.float64))  # a copy: pandas may share
         with torch.no_grad():
             out = actions(saved.shape, saved.params, states).numpy()
         names = [f"action.{k}" for k in range(saved.shape.act_dim)]
@@ -122,7 +122,6 @@ def train_ddopg(
             uri = log_deft_model("ddopg_policy", folder, _signature(saved), name="policy")
         name = registered_name(env)
         version, champion = register(uri, name, -final, run.info.run_id, score=SCORE_TAG)
-        mlflow.MlflowClient().set_registered_model_alias(name, LATEST, version)
     return {
         "env": env,
         "registered": f"models:/{name}/{version}",

@@ -1,0 +1,117 @@
+"""The DD-OPG flows: the benchmark (rows, curves, figures, MLflow), the registry hand-over with
+a resume in a fresh process, and bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from pipelines.bench_ddopg import bench_ddopg, ddopg_config, split_algorithms
+from pipelines.cli import app
+from pipelines.train_ddopg import load_registered, train_ddopg
+from policies.ddopg import rollout
+from policies.environments import make_env
+
+runner = CliRunner()
+
+
+def test_bench_writes_rows_curves_figures_and_runs(tmp_path: Path, own_tracking_store: str) -> None:
+    import mlflow
+
+    out = tmp_path / "ddopg.json"
+    result = bench_ddopg(["cartpole"], ["ddopg", "reinforce", "ppo"], [404], 2048, str(out))
+    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    rows = {r["algo"]: r for r in result["rows"]}
+    assert set(rows) == {"ddopg", "reinforce", "ppo"}
+    for row in rows.values():
+        assert row["env_steps"] >= 2000 and row["episodes"] >= 5
+        assert "steps_to_95" in row and row["first_return"] > 0
+    summary = {s["algo"]: s for s in result["summary"]}
+    assert summary["ddopg"]["steps_to_95_median"] >= 95
+    assert result["config"]["ddopg"]["cartpole/ddopg"]["sigma"] == 1.0
+    assert "| cartpole | ppo | 1 |" in out.with_suffix(".md").read_text()
+    assert (tmp_path / "ddopg-figures" / "cartpole.html").stat().st_size > 1000
+    runs = mlflow.search_runs(filter_string="tags.env = 'cartpole'", search_all_experiments=True)
+    assert sorted(runs["tags.algo"]) == ["ddopg", "ppo", "reinforce"]
+    ddopg_run = runs[runs["tags.algo"] == "ddopg"]["run_id"].iloc[0]
+    history = mlflow.MlflowClient().get_metric_history(ddopg_run, "episode_return")
+    assert len(history) == rows["ddopg"]["episodes"]
+
+
+def test_variants_parse_and_bad_names_are_refused() -> None:
+    names = split_algorithms("ddopg,ddopg[n_max=5,optimizer_steps=1],ppo")
+    assert names == ["ddopg", "ddopg[n_max=5,optimizer_steps=1]", "ppo"]
+    config = ddopg_config(names[1])
+    assert (config.n_max, config.optimizer_steps, config.sigma) == (5, 1, 1.0)
+    assert ddopg_config("ddopg", "swimmer").sigma == 3.0
+    with pytest.raises(ValueError, match="no setting 'bogus'"):
+        ddopg_config("ddopg[bogus=1]")
+    with pytest.raises(ValueError, match="is not a int"):
+        ddopg_config("ddopg[n_max=many]")
+    with pytest.raises(ValueError, match="unknown algorithm 'trpo'"):
+        ddopg_config("trpo")
+
+
+@pytest.fixture
+def one_thread() -> Iterator[None]:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_registered_policy_resumes_in_a_fresh_process(own_tracking_store: str) -> None:
+    """The resumed run's first rollout is the registered policy's (not a fresh MLP's), and its
+    buffer holds every stored trajectory plus the new ones."""
+    import mlflow
+
+    trained = train_ddopg("cartpole", 1500, seed=11, progress=False)
+    saved = load_registered("models:/cartpole-ddopg@latest")
+    assert len(saved.buffer) == trained["trajectories"] and saved.total_steps >= 1500
+    env = make_env("cartpole")
+    expected = rollout(env, saved.shape, saved.params, seed=0 + len(saved.buffer)).ret
+    fresh_first = trained["first_return"]
+    command = [sys.executable, "-m", "pipelines.cli", "ddopg", "--env", "cartpole",
+               "--steps", "300", "--resume", "models:/cartpole-ddopg@latest"]  # fmt: skip
+    done = subprocess.run(
+        command, capture_output=True, text=True, timeout=600, env=os.environ.copy()
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert f"first return {expected:.1f}" in done.stdout
+    assert expected != fresh_first  # the random MLP of seed 11 drops the pole at once
+    client = mlflow.MlflowClient()
+    latest = client.get_model_version_by_alias("cartpole-ddopg", "latest")
+    assert str(latest.version) == "2"
+    resumed = load_registered("models:/cartpole-ddopg/2")
+    assert len(resumed.buffer) > len(saved.buffer)
+    assert resumed.total_steps >= saved.total_steps + 300
+    assert resumed.curve.returns[: len(saved.curve.returns)] == saved.curve.returns
+    policy = mlflow.pyfunc.load_model("models:/cartpole-ddopg@latest")
+    import pandas as pd
+
+    acted = policy.predict(pd.DataFrame({f"obs.{k}": [0.0, 0.01] for k in range(4)}))
+    assert list(acted.columns) == ["action.0"] and acted.abs().max().max() <= 3.0
+
+
+def test_bad_input_is_refused_with_a_clear_message(own_tracking_store: str) -> None:
+    missing = runner.invoke(app, ["ddopg", "--resume", "models:/no-such-policy@latest"])
+    assert missing.exit_code == 1 and "no-such-policy" in missing.output
+    discrete = runner.invoke(app, ["ddopg", "--env", "CartPole-v1"])
+    assert discrete.exit_code == 1 and "Discrete action space" in discrete.output
+    zero = runner.invoke(app, ["ddopg", "--steps", "0"])
+    assert zero.exit_code == 1 and "step budget must be positive" in zero.output
+    bench = runner.invoke(app, ["bench", "ddopg", "--steps", "0"])
+    assert bench.exit_code == 2 and "--steps must be positive" in bench.output
+    variant = runner.invoke(app, ["bench", "ddopg", "--algos", "ddopg[bogus=1]"])
+    assert variant.exit_code == 2 and "no setting" in variant.output
+    unknown = runner.invoke(app, ["bench", "ddopg", "--envs", "acrobot"])
+    assert unknown.exit_code == 2 and "unknown environment 'acrobot'" in unknown.output
