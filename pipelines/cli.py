@@ -442,8 +442,8 @@ def bench_ddopg_command(
             else ""
         )
         console.print(
-            f"{entry['env']} {escape(entry['algo'])}: final return {entry['final_return_mean']:.1f} "
-            f"+/- {entry['final_return_std']:.1f}{extra}",
+            f"{entry['env']} {escape(entry['algo'])}: final return "
+            f"{entry['final_return_mean']:.1f} +/- {entry['final_return_std']:.1f}{extra}",
             highlight=False,
         )
     console.print(f"wrote {json_path}, its .md and figures; runs in MLflow", soft_wrap=True)

@@ -23,7 +23,7 @@ from policies.surrogate import (
     trajectory_log_likelihood,
     weighted_estimate,
 )
-from policies.trajectory_buffer import Trajectory, TrajectoryBuffer
+from policies.trajectory_buffer import Batch, Trajectory, TrajectoryBuffer
 
 Callback = Callable[[int, dict[str, float]], None]
 
@@ -96,28 +96,21 @@ def rollout(
 
 
 def surrogate_objective(
-    shape: MlpShape,
-    config: DdopgConfig,
-    behaviour: Tensor,
-    batch_states: Tensor,
-    batch_actions: Tensor,
-    mask: Tensor,
-    returns: Tensor,
-    params: Tensor,
+    shape: MlpShape, config: DdopgConfig, behaviour: Tensor, batch: Batch, params: Tensor
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """The penalized lower bound at ``params`` and its surrogate return and ESS.
+    """The penalized lower bound at ``params`` ``(P,)`` and its surrogate return and ESS.
 
     Args:
         behaviour: log likelihood of trajectory ``i`` under behaviour policy ``j``, ``(N, N)``.
-        batch_states: ``(N, T, Ds)``; batch_actions: ``(N, T, Du)``; mask: ``(N, T)``.
-        returns: ``(N,)``; params: ``(P,)``.
+        batch: the selected trajectories.
     """
     sigma = config.sigma * shape.half_range().to(torch.float64)
     target = trajectory_log_likelihood(
-        batch_actions, actions(shape, params, batch_states), mask, sigma
+        batch.actions, actions(shape, params, batch.states), batch.mask, sigma
     )
-    estimate = weighted_estimate(surrogate_log_weights(target, behaviour), returns)
-    return lower_bound(estimate, returns, config.penalty), estimate.expected_return, estimate.ess
+    estimate = weighted_estimate(surrogate_log_weights(target, behaviour), batch.returns)
+    bound = lower_bound(estimate, batch.returns, config.penalty)
+    return bound, estimate.expected_return, estimate.ess
 
 
 class Ddopg:
@@ -150,8 +143,6 @@ class Ddopg:
         self.total_steps = total_steps
         self.seed = seed
         self.rng = np.random.default_rng(seed)
-        torch.manual_seed(seed)
-        self.env.action_space.seed(seed)
         self._reset_seed: int | None = seed + len(buffer)
 
     @classmethod
@@ -189,29 +180,11 @@ class Ddopg:
         optimizer = torch.optim.Adam([params], lr=cfg.learning_rate)
         for _ in range(cfg.optimizer_steps):
             optimizer.zero_grad()
-            objective, _, _ = surrogate_objective(
-                self.shape,
-                cfg,
-                behaviour,
-                batch.states,
-                batch.actions,
-                batch.mask,
-                batch.returns,
-                params,
-            )
+            objective, _, _ = surrogate_objective(self.shape, cfg, behaviour, batch, params)
             (-objective).backward()  # type: ignore[no-untyped-call]
             optimizer.step()
         with torch.no_grad():
-            _, surrogate, ess = surrogate_objective(
-                self.shape,
-                cfg,
-                behaviour,
-                batch.states,
-                batch.actions,
-                batch.mask,
-                batch.returns,
-                params,
-            )
+            _, surrogate, ess = surrogate_objective(self.shape, cfg, behaviour, batch, params)
             if not torch.isfinite(params).all():
                 raise FloatingPointError("DD-OPG: the policy parameters became non-finite")
         self.params = params.detach()

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from sysid.data import (
     Channel,
@@ -109,6 +110,15 @@ def own_tracking_store(
     mlflow.set_tracking_uri(uri)  # clients made without a URI follow this, not the env
     yield uri
     mlflow.set_tracking_uri(tracking_store)
+
+
+@pytest.fixture
+def one_thread() -> Iterator[None]:
+    """The benchmark's setting: reductions in one order, so the run is reproducible."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(autouse=True)

@@ -7,11 +7,9 @@ import json
 import os
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-import torch
 from typer.testing import CliRunner
 
 from pipelines.bench_ddopg import bench_ddopg, ddopg_config, split_algorithms
@@ -58,14 +56,6 @@ def test_variants_parse_and_bad_names_are_refused() -> None:
         ddopg_config("ddopg[n_max=many]")
     with pytest.raises(ValueError, match="unknown algorithm 'trpo'"):
         ddopg_config("trpo")
-
-
-@pytest.fixture
-def one_thread() -> Iterator[None]:
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.mark.usefixtures("one_thread")

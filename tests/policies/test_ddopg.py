@@ -3,7 +3,6 @@ and that the learner improves on cartpole."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -101,6 +100,20 @@ def test_environments_reject_bad_input() -> None:
     assert steps == 1000
 
 
+@pytest.mark.mujoco
+def test_cartpole_lag_as_an_environment() -> None:
+    env = make_env("cartpole-lag")
+    observation, _ = env.reset(seed=3)
+    assert observation.shape == (6,) and env.action_space.shape == (1,)
+    rewards, done = [], False
+    while not done:  # full pushes one way: the cart leaves the 0.3 m limit within the horizon
+        observation, reward, terminated, truncated, _ = env.step(np.array([3.0]))
+        rewards.append(reward)
+        done = terminated or truncated
+    assert terminated and not truncated and len(rewards) < 500
+    assert max(rewards) <= 1.0
+
+
 def test_reward_to_go_and_linear_baseline() -> None:
     rewards = np.array([1.0, 2.0, 3.0])
     np.testing.assert_allclose(reward_to_go(rewards, 0.5), [1 + 1 + 0.75, 2 + 1.5, 3])
@@ -111,15 +124,6 @@ def test_reward_to_go_and_linear_baseline() -> None:
     np.testing.assert_array_equal(baseline.predict(states), np.zeros(50))
     baseline.fit([states], [features @ w])
     np.testing.assert_allclose(baseline.predict(states), features @ w, atol=1e-6)
-
-
-@pytest.fixture
-def one_thread() -> Iterator[None]:
-    """The benchmark's setting: reductions in one order, so the run is reproducible."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.mark.mujoco
