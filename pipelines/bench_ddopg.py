@@ -198,6 +198,22 @@ def curve_figure(env_name: str, jobs: list[dict[str, Any]], steps: int) -> go.Fi
     return figure
 
 
+def log_curve(run_id: str, curve: dict[str, list[Any]]) -> None:
+    """Every episode's return as the step metric ``episode_return`` (step: environment steps),
+    in batches: one call per episode would take minutes for thousands of episodes."""
+    import mlflow
+    from mlflow.entities import Metric
+
+    now = int(time.time() * 1000)
+    metrics = [
+        Metric("episode_return", float(r), now, int(s))
+        for s, r in zip(curve["steps"], curve["returns"], strict=True)
+    ]
+    client = mlflow.MlflowClient()
+    for start in range(0, len(metrics), 1000):  # MLflow's limit per batch
+        client.log_batch(run_id, metrics=metrics[start : start + 1000])
+
+
 def markdown_table(summary: list[dict[str, Any]]) -> str:
     lines = [
         "| env | algo | seeds | final return | steps to 95 (median) | reached 95 |",
@@ -273,11 +289,9 @@ def bench_ddopg(
                 experiment_id=experiment, run_name=f"{row['env']}-{row['algo']}-seed{row['seed']}",
                 nested=True, parent_run_id=parent.info.run_id,
                 tags={"env": row["env"], "algo": row["algo"]},
-            ):  # fmt: skip
+            ) as child:  # fmt: skip
                 mlflow.log_params({"env": row["env"], "algo": row["algo"], "seed": row["seed"]})
-                curve = job["curve"]
-                for s, r in zip(curve["steps"], curve["returns"], strict=True):
-                    mlflow.log_metric("episode_return", r, step=s)
+                log_curve(child.info.run_id, job["curve"])
                 final = {"final_return": row["final_return"], "seconds": row["seconds"]}
                 if row["steps_to_95"] is not None:
                     final["steps_to_95"] = float(row["steps_to_95"])

@@ -393,7 +393,7 @@ def bench_ddopg_command(
         str, typer.Option(help="Comma-separated: cartpole, mountaincar, swimmer, cartpole-lag.")
     ] = "cartpole",
     algos: Annotated[
-        str, typer.Option(help="Comma-separated: ddopg, reinforce, ppo, ddopg[key=value,...].")
+        str, typer.Option(help="Comma-separated: ddopg, reinforce, ppo, ddopg\\[key=value,...].")
     ] = "ddopg,reinforce,ppo",
     seeds: Annotated[
         str, typer.Option(help="A count N (the first N thesis seeds) or a list '404,931'.")
