@@ -100,7 +100,8 @@ def dynamics_predictor(folder: str) -> Callable[[pd.DataFrame], pd.DataFrame]:
     return predict
 
 
-def _signature(inputs: list[str], outputs: list[str], optional: tuple[str, ...] = ()) -> Any:
+def column_signature(inputs: list[str], outputs: list[str], optional: tuple[str, ...] = ()) -> Any:
+    """A pyfunc signature of named double columns (``optional`` ones may be absent)."""
     from mlflow.models import ModelSignature
     from mlflow.types import ColSpec, Schema, TensorSpec
 
@@ -132,7 +133,9 @@ def register_iteration(
         tmp = Path(folder)
         dyn_folder = save_dynamics(SavedDynamics(dynamics.model, layout), tmp / "dynamics")
         y_cols, u_cols = _columns(outputs, "y"), _columns(inputs, "u")
-        dyn_sig = _signature(u_cols + y_cols, [f"{k}.{c}" for k in ("mean", "std") for c in y_cols])
+        dyn_sig = column_signature(
+            u_cols + y_cols, [f"{k}.{c}" for k in ("mean", "std") for c in y_cols]
+        )
         dyn_uri = log_deft_model(
             "pilco_dynamics", dyn_folder, dyn_sig, name=f"dynamics-iteration-{iteration}"
         )
@@ -141,7 +144,7 @@ def register_iteration(
             json.dumps({"inputs": inputs, "outputs": outputs})
         )
         controlled = [outputs[k] for k in policy.error_index]
-        pol_sig = _signature(y_cols, u_cols, tuple(_columns(controlled, "goal")))
+        pol_sig = column_signature(y_cols, u_cols, tuple(_columns(controlled, "goal")))
         pol_uri = log_deft_model(
             "policy", pol_folder, pol_sig, name=f"policy-iteration-{iteration}"
         )

@@ -21,6 +21,7 @@ import pandas as pd
 import torch
 from prefect import flow
 
+from pipelines.policy_registry import column_signature
 from pipelines.registry import download_deft_artifact, log_deft_model, register
 from pipelines.tracking import git_commit, use_tracking_store
 from policies.ddopg import Ddopg, DdopgConfig, default_config
@@ -50,19 +51,6 @@ def ddopg_predictor(folder: str) -> Callable[[pd.DataFrame], pd.DataFrame]:
         return pd.DataFrame(out, columns=names, index=frame.index)
 
     return predict
-
-
-def _signature(saved: SavedDdopg) -> Any:
-    from mlflow.models import ModelSignature
-    from mlflow.types import ColSpec, Schema, TensorSpec
-
-    ins: list[ColSpec | TensorSpec] = [
-        ColSpec("double", f"obs.{k}") for k in range(saved.shape.obs_dim)
-    ]
-    outs: list[ColSpec | TensorSpec] = [
-        ColSpec("double", f"action.{k}") for k in range(saved.shape.act_dim)
-    ]
-    return ModelSignature(inputs=Schema(ins), outputs=Schema(outs))
 
 
 def load_registered(model_uri: str) -> SavedDdopg:
@@ -119,7 +107,11 @@ def train_ddopg(
         saved = SavedDdopg.of(agent, env, horizon_of(env))
         with tempfile.TemporaryDirectory(prefix="deft-ddopg-") as tmp:
             folder = save_ddopg(saved, Path(tmp) / "ddopg")
-            uri = log_deft_model("ddopg_policy", folder, _signature(saved), name="policy")
+            columns = column_signature(
+                [f"obs.{k}" for k in range(saved.shape.obs_dim)],
+                [f"action.{k}" for k in range(saved.shape.act_dim)],
+            )
+            uri = log_deft_model("ddopg_policy", folder, columns, name="policy")
         name = registered_name(env)
         version, champion = register(uri, name, -final, run.info.run_id, score=SCORE_TAG)
     return {
