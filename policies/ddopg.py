@@ -95,6 +95,11 @@ def rollout(
     return Trajectory(np.array(states), np.array(taken), np.array(rewards), params.numpy().copy())
 
 
+def evaluation_std(shape: MlpShape, config: DdopgConfig) -> Tensor:
+    """Sigma of eq. 107 as a standard deviation per action dimension, shape ``(Du,)``."""
+    return config.sigma * shape.half_range().to(torch.float64)
+
+
 def surrogate_objective(
     shape: MlpShape, config: DdopgConfig, behaviour: Tensor, batch: Batch, params: Tensor
 ) -> tuple[Tensor, Tensor, Tensor]:
@@ -104,9 +109,11 @@ def surrogate_objective(
         behaviour: log likelihood of trajectory ``i`` under behaviour policy ``j``, ``(N, N)``.
         batch: the selected trajectories.
     """
-    sigma = config.sigma * shape.half_range().to(torch.float64)
     target = trajectory_log_likelihood(
-        batch.actions, actions(shape, params, batch.states), batch.mask, sigma
+        batch.actions,
+        actions(shape, params, batch.states),
+        batch.mask,
+        evaluation_std(shape, config),
     )
     estimate = weighted_estimate(surrogate_log_weights(target, behaviour), batch.returns)
     bound = lower_bound(estimate, batch.returns, config.penalty)
@@ -172,9 +179,9 @@ class Ddopg:
         cfg = self.config
         batch = self.buffer.batch(self.buffer.select(cfg.n_max, cfg.temperature, self.rng))
         n = len(batch.returns)
-        sigma = cfg.sigma * self.shape.half_range().to(torch.float64)
         with torch.no_grad():  # the behaviour mixture is fixed during the optimization
             means = actions(self.shape, batch.params, batch.states.expand(n, *batch.states.shape))
+            sigma = evaluation_std(self.shape, cfg)
             behaviour = trajectory_log_likelihood(batch.actions, means, batch.mask, sigma)
         params = self.params.clone().requires_grad_(True)
         optimizer = torch.optim.Adam([params], lr=cfg.learning_rate)
