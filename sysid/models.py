@@ -44,7 +44,7 @@ MODEL_NAMES = tuple(MODEL_CLASSES)
 BENCHMARK_DEFAULTS: dict[str, dict[str, Any]] = {
     "arx": {},
     "gp-narx": {"num_inducing": 100, "num_steps": 300},
-    "msgp": {"num_inducing": 100, "num_steps": 50, "lr": 0.01},
+    "msgp": {"num_inducing": 100},
     "prssm": {"latent_dim": None, "subtrajectory_length": None},
 }
 

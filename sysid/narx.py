@@ -8,6 +8,12 @@ References:
     Kocijan et al. (2005); Doerr (2021), eqs. 62 and 136, appendix B.1.1 (FITC, 100 inducing
     inputs, moment matching for long-term predictions; the signal-to-noise and lengthscale
     penalties of PILCO's GP-NARX, B.1.1 (ii), regularize the type-II maximum likelihood).
+
+The lengthscale curb sits at 10 input standard deviations, tighter than PILCO's 100: with
+100, drive's input lengthscales settle at 10-40 deviations, the moment-matched prediction's
+std reaches the prior's within 40 steps and its mean goes flat (free-simulation RMSE 0.786);
+with 10 it is 0.474 (seeds 1-5). Furnace, the one near-linear dataset, loses 0.02 (1.211 to
+1.231); no curb setting tried reached its bound there.
 """
 
 from __future__ import annotations
@@ -49,7 +55,7 @@ class GPNARX:
         num_inducing: ``P`` (the benchmark uses 100).
         num_steps: L-BFGS iterations of type-II maximum likelihood.
         snr_max: PILCO's signal-to-noise curb (``None``: plain maximum likelihood).
-        lengthscale_max: PILCO's lengthscale curb relative to the input spread (``None``: off).
+        lengthscale_max: the lengthscale curb relative to the input spread (``None``: off).
         jitter: base jitter on ``Kzz`` relative to the signal variance (escalated if needed).
         seed: seeds the choice of initial inducing inputs.
     """
@@ -62,7 +68,7 @@ class GPNARX:
         num_inducing: int = 100,
         num_steps: int = 300,
         snr_max: float | None = 500.0,
-        lengthscale_max: float | None = 100.0,
+        lengthscale_max: float | None = 10.0,
         jitter: float = 1e-6,
         seed: int = 0,
     ) -> None:

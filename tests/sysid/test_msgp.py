@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import pyro
 import pyro.poutine as poutine
+import pytest
 import torch
 
 from sysid.msgp import MSGP
 from tests.sysid.test_narx import linear_system
 
 
-def small_model(seed: int = 0, steps: int = 5) -> MSGP:
-    return MSGP(1, 1, num_inducing=15, num_steps=steps, lr=0.01, init_steps=20, seed=seed)
+def small_model(seed: int = 0, steps: int = 5, **options: Any) -> MSGP:
+    return MSGP(
+        1, 1, num_inducing=15, num_steps=steps, lr=0.01, init_steps=20, seed=seed, **options
+    )
 
 
 def test_program_observes_every_trajectory_under_its_marginals() -> None:
@@ -91,3 +96,36 @@ def test_closed_loop_trajectories_enter_the_likelihood_through_the_policy() -> N
     open_loop = poutine.trace(model).get_trace([(u, y)], None)
     # closed loop the simulated inputs come from the predicted outputs, not the recorded ones
     assert trace.log_prob_sum() != open_loop.log_prob_sum()
+
+
+def test_validation_picks_the_step_count_with_the_best_held_out_tails() -> None:
+    data = [linear_system(120, 7, noise=0.1), linear_system(80, 8, noise=0.1)]
+    curve: list[tuple[int, dict[str, float]]] = []
+    pyro.set_rng_seed(7)
+    model = small_model(seed=7, steps=40, validation_fraction=0.25, check_every=5, patience=2)
+    losses = model.fit(data, callback=lambda step, metrics: curve.append((step, metrics)))
+    checks = [(step, m["validation_rmse"]) for step, m in curve if "validation_rmse" in m]
+    selection = [m["selection_loss"] for _, m in curve if "selection_loss" in m]
+    final = [m["loss"] for _, m in curve if "loss" in m]
+    assert [step for step, _ in checks] == [4 + 5 * k for k in range(len(checks))]
+    best = min(range(len(checks)), key=lambda k: checks[k][1])
+    assert model.selected_steps == checks[best][0] + 1
+    # the selection run stops `patience` checks after its best, or at num_steps
+    assert len(checks) == min(best + 1 + 2, 8)
+    assert len(final) == model.selected_steps and losses == selection + final
+    # the final model is a fresh training on all of the data for the chosen count
+    pyro.set_rng_seed(7)
+    again = small_model(seed=7, steps=model.selected_steps)
+    assert again.fit(data) == final
+    u, y = data[0]
+    torch.testing.assert_close(
+        model.simulate(u, y[:1]).mean, again.simulate(u, y[:1]).mean, rtol=0, atol=0
+    )
+
+
+def test_validation_needs_a_recording_long_enough_to_split() -> None:
+    model = small_model(validation_fraction=0.2)
+    with pytest.raises(ValueError, match="long enough to hold out 20%"):
+        model.fit([linear_system(2, 0)])
+    with pytest.raises(ValueError, match="validation_fraction"):
+        small_model(validation_fraction=1.0)
