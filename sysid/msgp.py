@@ -332,7 +332,7 @@ class MSGP(PyroModule):
         self.initialize([r for r, _ in heads])
         losses += self._train(
             [r for r, _ in heads],
-            [p for _, p in heads] if any(p is not None for _, p in heads) else None,
+            [p for _, p in heads],
             self.num_steps,
             "selection_loss",
             0,

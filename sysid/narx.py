@@ -13,7 +13,8 @@ The lengthscale curb sits at 10 input standard deviations, tighter than PILCO's 
 100, drive's input lengthscales settle at 10-40 deviations, the moment-matched prediction's
 std reaches the prior's within 40 steps and its mean goes flat (free-simulation RMSE 0.786);
 with 10 it is 0.474 (seeds 1-5). Furnace, the one near-linear dataset, loses 0.02 (1.211 to
-1.231); no curb setting tried reached its bound there.
+1.231), as do the smooth synthetic systems 3 and 4 (0.087 to 0.230, 1.652 to 1.874); no curb
+setting tried reached furnace's bound.
 """
 
 from __future__ import annotations
