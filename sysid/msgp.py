@@ -281,7 +281,7 @@ class MSGP(PyroModule):
         self.selected_steps = self.num_steps
         if self.validation_fraction > 0:
             heads, tails = self._split(recordings, policies)
-            self.selected_steps = self._select_steps(heads, tails, losses, callback)
+            self.selected_steps, losses = self._select_steps(heads, tails, callback)
         self.initialize(recordings)
         offset = len(losses)
         final = self._train(recordings, policies, self.selected_steps, "loss", offset, callback)
@@ -312,10 +312,9 @@ class MSGP(PyroModule):
         self,
         heads: list[tuple[Recording, Policy | None]],
         tails: list[tuple[Recording, Policy | None]],
-        losses: list[float],
         callback: Callback | None,
-    ) -> int:
-        """Train on the heads; the step count whose tails free-simulate best."""
+    ) -> tuple[int, list[float]]:
+        """Train on the heads; the step count whose tails free-simulate best, and the losses."""
         best, best_steps, since_best = float("inf"), self.num_steps, 0
 
         def check(step: int) -> bool:
@@ -330,7 +329,7 @@ class MSGP(PyroModule):
             return since_best >= self.patience
 
         self.initialize([r for r, _ in heads])
-        losses += self._train(
+        losses = self._train(
             [r for r, _ in heads],
             [p for _, p in heads],
             self.num_steps,
@@ -339,7 +338,7 @@ class MSGP(PyroModule):
             callback,
             check,
         )
-        return best_steps
+        return best_steps, losses
 
     def _tail_rmse(self, tails: list[tuple[Recording, Policy | None]]) -> float:
         """Free-simulation RMSE over the held-out samples (normalized units)."""
