@@ -127,6 +127,15 @@ def simulate_in_units(
     return mean * norm.y_std + norm.y_mean, np.sqrt(var) * norm.y_std
 
 
+def pooled_rmse(pairs: list[tuple[Tensor, Tensor]]) -> float:
+    """RMSE over all elements of several ``(prediction, target)`` pairs of equal shapes."""
+    sq, count = 0.0, 0
+    for prediction, target in pairs:
+        err = prediction - target
+        sq, count = sq + float((err**2).sum()), count + err.numel()
+    return math.sqrt(sq / count)
+
+
 def metrics(predictions: list[ExperimentPrediction]) -> Metrics:
     """RMSE, NLL per sample and 95 % coverage over the predicted samples."""
     y = np.concatenate([p.y[p.lag :] for p in predictions])

@@ -45,6 +45,7 @@ from pyro.nn import PyroModule, PyroParam
 from torch import Tensor
 from torch.distributions import constraints
 
+from sysid.evaluate import pooled_rmse
 from sysid.gp import GPPosterior, SquaredExponential, jitter_cholesky
 from sysid.gp.sparse import Callback
 from sysid.narx import GPNARX, gp_step
@@ -342,11 +343,10 @@ class MSGP(PyroModule):
 
     def _tail_rmse(self, tails: list[tuple[Recording, Policy | None]]) -> float:
         """Free-simulation RMSE over the held-out samples (normalized units)."""
-        errors = []
-        for (u, y), policy in tails:
-            pred = self.simulate(u, y[: self.lag], policy=policy)
-            errors.append((pred.mean[self.lag :] - y[self.lag :]).reshape(-1))
-        return float(torch.cat(errors).pow(2).mean().sqrt())
+        lag = self.lag
+        return pooled_rmse(
+            [(self.simulate(u, y[:lag], policy=p).mean[lag:], y[lag:]) for (u, y), p in tails]
+        )
 
     def _train(
         self,

@@ -48,6 +48,7 @@ from pyro.nn import PyroModule, PyroParam
 from torch import Tensor, nn
 from torch.distributions import constraints
 
+from sysid.evaluate import pooled_rmse
 from sysid.gp.kernels import Linear, SquaredExponential
 from sysid.gp.linalg import jitter_cholesky
 from sysid.gp.sparse import Callback
@@ -528,12 +529,8 @@ class PRSSM:
         return losses
 
     def _rmse(self, recordings: list[Recording]) -> float:
-        sq, count = 0.0, 0
-        for u, y in recordings:
-            pred = self.simulate(u, y[: self.window])
-            err = pred.mean[self.window :] - y[self.window :]
-            sq, count = sq + float((err**2).sum()), count + err.numel()
-        return math.sqrt(sq / count)
+        w = self.window
+        return pooled_rmse([(self.simulate(u, y[:w]).mean[w:], y[w:]) for u, y in recordings])
 
     def sample(
         self, u: Tensor, y_init: Tensor, num_samples: int | None = None
