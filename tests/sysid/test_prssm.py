@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch.distributions import kl_divergence
 
-from sysid.prssm import PRSSM, default_latent_dim
+from sysid.prssm import PRSSM, default_latent_dim, stratified_picks
 
 
 def _small(window: int = 2, **overrides: object) -> PRSSM:
@@ -168,3 +168,42 @@ def test_refit_derives_the_latent_dimension_again() -> None:
     assert model.latent_dim == 4
     model.fit(_recordings(dy=3))
     assert model.latent_dim == 6 and model.requested_latent_dim is None
+
+
+def test_stratified_picks_cover_every_stratum_and_are_uniform() -> None:
+    g = torch.Generator().manual_seed(0)
+    count, batch, draws = 23, 5, 40_000
+    picks = torch.stack([stratified_picks(count, batch, g) for _ in range(draws)])
+    edges = torch.linspace(0, count, batch + 1)
+    assert ((picks >= edges[:-1].floor()) & (picks < edges[1:].ceil())).all()
+    frequency = torch.bincount(picks.flatten(), minlength=count).double() / (draws * batch)
+    # each window has probability 1/count (strata of 4.6 windows share their edge windows);
+    # binomial standard error of a frequency near 1/23 over 200k picks: 4.5e-4
+    assert (frequency - 1 / count).abs().max() < 5 * 4.5e-4
+
+
+def _unconstrained(model: PRSSM) -> dict[str, torch.Tensor]:
+    parts = model._parts()
+    return {
+        f"{i}.{k}": v.detach().clone() for i, m in enumerate(parts) for k, v in m.named_parameters()
+    }
+
+
+def test_the_model_is_the_mean_of_the_last_iterates() -> None:
+    """Averaging does not change the path, only what is returned: the mean of the
+    (unconstrained) parameters over the last half of the same run without averaging."""
+    recordings = _recordings()
+    plain = _small(num_steps=6, average_fraction=0.0)
+    snapshots: list[dict[str, torch.Tensor]] = []
+    plain.fit(recordings, callback=lambda step, metrics: snapshots.append(_unconstrained(plain)))
+    averaged = _small(num_steps=6, average_fraction=0.5)
+    averaged.fit(recordings)
+    final = _unconstrained(averaged)
+    assert set(final) == set(snapshots[-1])
+    for name, value in final.items():
+        expected = torch.stack([s[name] for s in snapshots[3:]]).mean(0)
+        torch.testing.assert_close(value, expected, rtol=1e-12, atol=1e-12)
+    noise = "0.process_noise_unconstrained"
+    assert not torch.equal(final[noise], snapshots[-1][noise])
+    with pytest.raises(ValueError, match="average_fraction"):
+        PRSSM(2, average_fraction=1.5)
