@@ -249,3 +249,8 @@ def verify_champion(name: str, store: str | Path) -> ChampionCheck:
         errors.append((mean - e.y)[lag:])
     reproduced = float(np.sqrt(np.mean(np.concatenate(errors) ** 2)))
     return ChampionCheck(name, str(version.version), run.data.metrics["rmse"], reproduced)
+
+
+DynamicsModel = DeftModel
+"""The class's name before commit dff307f: the code file of a model registered then imports
+it, so registries from that time keep loading (their ARX champions never get replaced)."""
