@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import plotly.graph_objects as go
+import torch
 from plotly.subplots import make_subplots
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
@@ -22,12 +23,14 @@ from prefect.task_runners import ThreadPoolTaskRunner
 
 from pipelines.figures import write_html
 from pipelines.policy_registry import register_iteration
+from pipelines.runners import Runner, task_runner
 from pipelines.tracking import git_commit, use_tracking_store
 from policies.bo_pid import tune_by_bayesian_optimization
 from policies.persistence import SavedDynamics, SavedPolicy
 from policies.pilco_pid import PilcoPidConfig, PilcoPidResult, default_config, run_pilco_pid
 from policies.plants import make_plant
 from policies.recording import rollouts_dataset
+from policies.trials import largest_push, tracking_trial
 from sysid.data import write_dataset
 
 METHODS = ("pilco-pid", "bayes-opt")
@@ -48,6 +51,12 @@ class PidRow:
     final_gains: dict[str, float]
     seconds: float
     """Wall time of the method's run."""
+    largest_push: float | None = None
+    """Largest impulse on the pole (rad/s) the final controller balances through
+    (:func:`policies.trials.largest_push`; cartpole-lag only)."""
+    tracking_cart_rms: float | None = None
+    """RMS cart error (m) of the final controller following a 0.1 m, 10 s sine over the
+    second half of 20 s (:func:`policies.trials.tracking_trial`); ``None`` if it fell."""
 
 
 def _pilco_row(result: PilcoPidResult, config: PilcoPidConfig, seed: int, seconds: float) -> PidRow:
@@ -68,7 +77,19 @@ def _pilco_row(result: PilcoPidResult, config: PilcoPidConfig, seed: int, second
 
 @task(task_run_name="{method}-{plant}-seed{seed}", cache_policy=NO_CACHE)
 def tune_job(plant: str, method: str, seed: int, store: str, max_iterations: int) -> dict[str, Any]:
-    """One (method, seed): the row, the per-iteration curve and what the figures need."""
+    """One (method, seed): the row, the per-iteration curve and what the figures need.
+
+    Runs on one torch thread, so the numbers do not depend on the runner (as in
+    :func:`pipelines.training.train_and_evaluate`)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _tune(plant, method, seed, store, max_iterations)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _tune(plant: str, method: str, seed: int, store: str, max_iterations: int) -> dict[str, Any]:
     import time
 
     config = default_config(plant, seed)
@@ -115,6 +136,8 @@ def tune_job(plant: str, method: str, seed: int, store: str, max_iterations: int
         hand_over = []
     else:
         raise ValueError(f"unknown method '{method}' (known: {', '.join(METHODS)})")
+    if plant == "cartpole-lag":
+        row = with_trials(row, config)
     dataset = rollouts_dataset(
         f"{plant}-{method}-seed{seed}",
         make_plant(plant, seed),
@@ -127,6 +150,17 @@ def tune_job(plant: str, method: str, seed: int, store: str, max_iterations: int
         "row": asdict(row), "curve": curve, "bands": bands, "config": _config_params(config),
         "hand_over": hand_over,
     }  # fmt: skip
+
+
+def with_trials(row: PidRow, config: PilcoPidConfig) -> PidRow:
+    """The row with the final controller's impulse and tracking trials."""
+    theta = np.array([row.final_gains[n] for n in config.structure.names])
+    tracking = tracking_trial(config.structure, theta, hold=config.hold)
+    return dataclasses.replace(
+        row,
+        largest_push=largest_push(config.structure, theta, hold=config.hold),
+        tracking_cart_rms=float(tracking.error_rms[0]) if tracking.survived else None,
+    )
 
 
 def hand_over_models(
@@ -253,6 +287,7 @@ def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+# one job at a time unless a caller picks another runner (:func:`run_benchmark`)
 @flow(name="bench-pilco-pid", task_runner=ThreadPoolTaskRunner(max_workers=1))
 def bench_pilco_pid(
     plant: str, seeds: list[int], out_json: str, store: str, methods: list[str],
@@ -322,4 +357,14 @@ def bench_pilco_pid(
         mlflow.log_artifact(str(out))
         for name, figure in figures.items():  # plotly.js from its CDN inside MLflow's viewer
             mlflow.log_text(figure.to_html(include_plotlyjs="cdn"), f"figures/{name}")
+    return result
+
+
+def run_benchmark(
+    plant: str, seeds: list[int], out_json: str, store: str, methods: list[str],
+    max_iterations: int = 8, *, runner: Runner = "sequential", workers: int = 2,
+) -> dict[str, Any]:  # fmt: skip
+    """:func:`bench_pilco_pid` on the chosen task runner."""
+    configured = bench_pilco_pid.with_options(task_runner=task_runner(runner, workers))
+    result: dict[str, Any] = configured(plant, seeds, out_json, store, methods, max_iterations)
     return result

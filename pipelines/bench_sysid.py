@@ -11,11 +11,9 @@ workers never write to the tracking store.
 from __future__ import annotations
 
 import json
-import logging
-import os
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -25,12 +23,11 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from rich.progress import Progress
 
 from pipelines.figures import prediction_figure, write_html
+from pipelines.runners import Runner, task_runner
 from pipelines.runs import record_training
 from pipelines.tracking import git_commit, use_tracking_store
 from pipelines.training import BenchmarkRow, TrainingResult, train_and_evaluate
 from sysid.data import Dataset, read_dataset, stored_sha256
-
-Runner = Literal["sequential", "dask"]
 
 
 @task(task_run_name="train-{dataset.name}-{model_name}-seed{seed}", cache_policy=NO_CACHE)
@@ -174,30 +171,6 @@ def bench_sysid(
         if mean_rmse:
             mlflow.log_metric("mean_rmse", float(np.mean(mean_rmse)))
     return result_json
-
-
-def task_runner(
-    runner: Runner, workers: int = 2, dask_address: str | None = None
-) -> ThreadPoolTaskRunner[Any] | Any:
-    """One job at a time in this process, or Dask (local cluster of ``workers`` processes
-    with one thread each, or the scheduler at ``dask_address``)."""
-    if runner == "sequential":
-        return ThreadPoolTaskRunner(max_workers=1)
-    if runner != "dask":
-        raise ValueError(f"unknown runner '{runner}' (known: sequential, dask)")
-    # distributed narrates every worker start and stop at INFO (workers inherit the env)
-    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
-    logging.getLogger("distributed").setLevel(logging.WARNING)
-    from prefect_dask.task_runners import DaskTaskRunner
-
-    if dask_address:
-        return DaskTaskRunner(address=dask_address)
-    return DaskTaskRunner(
-        cluster_kwargs={
-            "n_workers": workers, "threads_per_worker": 1, "processes": True,
-            "dashboard_address": None,
-        }
-    )  # fmt: skip
 
 
 def run_benchmark(

@@ -302,6 +302,10 @@ def bench_pilco_pid_command(
     json_path: Annotated[Path, typer.Option("--json", help="Output JSON file.")] = Path(
         "bench/pilco-pid.json"
     ),
+    runner: Annotated[
+        str, typer.Option(help="sequential (this process) or dask (prefect-dask).")
+    ] = "sequential",
+    workers: Annotated[int, typer.Option(help="Workers of the local Dask cluster.")] = 2,
     store: StoreOption = DEFAULT_STORE,
 ) -> None:
     """PILCO-PID and Bayesian optimization from zero gains per seed: rollouts and interaction
@@ -318,13 +322,16 @@ def bench_pilco_pid_command(
     method_list = _split_list(methods)
     if unknown := [m for m in method_list if m not in ("pilco-pid", "bayes-opt")]:
         raise typer.BadParameter(f"unknown methods {unknown} (known: pilco-pid, bayes-opt)")
+    if runner not in ("sequential", "dask"):
+        raise typer.BadParameter(f"unknown runner '{runner}' (known: sequential, dask)")
     _check_tracking()
     apply_prefect_defaults()
-    from pipelines.bench_pilco_pid import bench_pilco_pid
+    from pipelines.bench_pilco_pid import run_benchmark
 
-    result = bench_pilco_pid(
-        plant, parse_seeds(seeds), str(json_path), str(store), method_list, iterations
-    )
+    result = run_benchmark(
+        plant, parse_seeds(seeds), str(json_path), str(store), method_list, iterations,
+        runner=runner, workers=workers,  # type: ignore[arg-type]
+    )  # fmt: skip
     for entry in result["summary"]:
         console.print(
             f"{entry['method']}: {entry['successes']}/{entry['seeds']} seeds succeeded; rollouts "

@@ -3,8 +3,9 @@ as pyfunc models (:class:`pipelines.registry.DeftModel`), registered as
 ``<plant>-gp-narx`` and ``<plant>-pid``; ``champion`` follows the lowest experienced cost.
 
 Pyfunc of a policy: one row per controller period with the measured outputs ``y.<name>``
-(and optionally the goals ``goal.<name>`` of the controlled ones) -> the squashed commands
-``u.<name>`` of a PID started fresh at the first row.
+(each the mean of the plant's samples over the period, as in training; optionally also the
+goals ``goal.<name>`` of the controlled ones) -> the squashed commands ``u.<name>`` of a
+PID started fresh at the first row.
 
 Pyfunc of a dynamics model: one row per period of a recorded trajectory (``u.*``, ``y.*``)
 -> the one-step prediction ``mean.y.*``, ``std.y.*`` of the next outputs from each row's

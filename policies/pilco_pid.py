@@ -8,9 +8,12 @@ runs its full length without hitting a safety limit (and, where configured, ends
 the goal).
 
 The controller runs every ``hold`` plant periods (the model's period, 25 Hz on
-``cartpole-lag``'s 100 Hz): the command is held, the last measurement of the interval
-closes the loop. Commands are squashed by ``limit * sin(u / limit)`` on the plant exactly as
-in the prediction.
+``cartpole-lag``'s 100 Hz): the command is held, and the mean of the interval's measurements
+closes the loop and is what the model learns from. That is the thesis' down-sampling with a
+low-pass filter, done causally so the controller sees what the model predicts; it halves the
+sensor noise, which in the NARX regressors biased the fitted closed-loop damping (on the
+last sample alone, 1 of 5 benchmark seeds balanced; noise-free, 2 of 2). Commands are
+squashed by ``limit * sin(u / limit)`` on the plant exactly as in the prediction.
 """
 
 from __future__ import annotations
@@ -77,8 +80,9 @@ class PilcoPidConfig:
 
 
 class HeldPlant:
-    """A plant driven every ``hold`` periods: the command is held, the last measurement
-    returned (the controller's and the model's sampling)."""
+    """A plant driven every ``hold`` periods: the command is held, the mean of the interval's
+    ``hold`` measurements returned (the controller's and the model's sampling; a boxcar
+    anti-aliasing filter, so the noise std drops by ``sqrt(hold)``)."""
 
     def __init__(self, plant: Plant, hold: int) -> None:
         self.plant, self.hold = plant, hold
@@ -93,11 +97,13 @@ class HeldPlant:
         return self.plant.reset(initial_state)
 
     def step(self, command: NDArray[np.float64]) -> tuple[NDArray[np.float64], bool]:
+        measured = []
         for _ in range(self.hold):
             y, stop = self.plant.step(command)
+            measured.append(y)
             if stop:
-                return y, True
-        return y, False
+                break
+        return np.mean(measured, axis=0), stop
 
 
 @dataclass(frozen=True)

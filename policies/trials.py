@@ -64,3 +64,18 @@ def tracking_trial(
         return np.array([amplitude * math.sin(2 * math.pi * t / period), 0.0])
 
     return _run(CartpoleLag(seed), hold, structure, theta, seconds, goal=goal)
+
+
+def largest_push(
+    structure: PIDStructure, theta: NDArray[np.float64], *, seed: int = 0, hold: int = 4,
+    pushes: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0),
+) -> float:  # fmt: skip
+    """The largest impulse in ``pushes`` (rad/s) that :func:`impulse_trial` survives with the
+    pole back within 1 deg RMS; 0 if none."""
+    best = 0.0
+    for push in pushes:
+        trial = impulse_trial(structure, theta, seed=seed, hold=hold, angular_velocity=push)
+        if not (trial.survived and trial.error_rms[1] < math.radians(1.0)):
+            break
+        best = push
+    return best

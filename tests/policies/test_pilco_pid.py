@@ -64,3 +64,25 @@ def test_bayesian_optimization_baseline_counts_its_rollouts() -> None:
     assert len(result.evaluations) == result.rollouts_to_success
     assert result.evaluations[-1].success and result.evaluations[-1].cost < 0.6
     assert result.interaction_seconds == sum(e.rollout.seconds for e in result.evaluations)
+
+
+@pytest.mark.mujoco
+def test_the_held_plant_returns_the_mean_of_its_interval() -> None:
+    from policies.plants.cartpole_lag import CartpoleLag
+
+    held, twin = HeldPlant(CartpoleLag(seed=5), 4), CartpoleLag(seed=5)
+    start = np.array([0.0, 0.05, 0.0, 0.0])
+    held.reset(start), twin.reset(start)
+    command = np.array([0.5])
+    for _ in range(10):
+        y, stop = held.step(command)
+        expected = np.mean([twin.step(command)[0] for _ in range(4)], axis=0)
+        np.testing.assert_allclose(y, expected, rtol=0, atol=1e-15)
+        assert not stop
+    # the sensor noise of the mean is half a single sample's (1 mm on the cart at rest)
+    still = HeldPlant(CartpoleLag(seed=6), 4)
+    samples = []
+    for _ in range(300):
+        still.reset(np.zeros(4))
+        samples.append(still.step(np.zeros(1))[0][0])
+    assert np.std(samples) == pytest.approx(0.0005, rel=0.15)
