@@ -46,11 +46,15 @@ def save_dynamics(saved: SavedDynamics, directory: str | Path) -> Path:
     """``spec.json`` (layout, jitter) and ``weights.safetensors`` (posterior, W, b)."""
 
     def write(tmp: Path) -> None:
+        # clones: safetensors refuses views into a larger storage (Dask's unpickled tensors)
         tensors = {
             f"posterior.{k}": getattr(saved.model.posterior, k).detach().clone().contiguous()
             for k in GPPosterior.__dataclass_fields__
         }
-        tensors |= {"linear": saved.model.linear.contiguous(), "bias": saved.model.bias}
+        tensors |= {
+            "linear": saved.model.linear.detach().clone().contiguous(),
+            "bias": saved.model.bias.detach().clone().contiguous(),
+        }
         save_file(tensors, str(tmp / "weights.safetensors"))
         spec = {"format": DYNAMICS_FORMAT, "layout": saved.layout, "jitter": saved.model.jitter}
         (tmp / "spec.json").write_text(json.dumps(spec, indent=2))

@@ -48,13 +48,14 @@ def test_dynamics_round_trip_and_corrupt_files(tmp_path: Path) -> None:
         variance=torch.ones(2, dtype=F64),
         noise=torch.full((2,), 0.01, dtype=F64),
     )
-    model = DynamicsModel(
-        posterior, torch.randn(2, 3, generator=g, dtype=F64), torch.zeros(2, dtype=F64), 1e-6
-    )
+    # a strided view as bias: least-squares solutions come back column-major
+    bias = torch.randn(2, 4, generator=g, dtype=F64)[:, 0]
+    model = DynamicsModel(posterior, torch.randn(2, 3, generator=g, dtype=F64), bias, 1e-6)
     folder = save_dynamics(SavedDynamics(model, {"plant": "p", "history_y": 1}), tmp_path / "d")
     loaded = load_dynamics(folder)
     assert loaded.layout == {"plant": "p", "history_y": 1}
     torch.testing.assert_close(loaded.model.linear, model.linear)
+    torch.testing.assert_close(loaded.model.bias, model.bias)
     x = torch.randn(5, 3, generator=g, dtype=F64)
     torch.testing.assert_close(loaded.model.posterior.predict(x)[0], posterior.predict(x)[0])
     (folder / "weights.safetensors").write_bytes(b"junk")
