@@ -48,6 +48,7 @@ def tune_pid(
     """Optimize, run and refit from the registered model; returns the outcome."""
     import mlflow
 
+    experiment = use_tracking_store()  # before the download: the URI resolves in this store
     saved = load_registered_dynamics(model_uri)
     if saved.layout.get("plant") != plant:
         raise ValueError(
@@ -59,7 +60,6 @@ def tune_pid(
         hold=layout["hold"], max_iterations=max_iterations,
     )  # fmt: skip
     earlier = stored_rollouts(store, saved.layout["rollouts_dataset"])
-    experiment = use_tracking_store()
     target = make_plant(plant, seed)
     with mlflow.start_run(experiment_id=experiment, run_name=f"tune-pid-{plant}") as run:
         mlflow.log_params({"plant": plant, "model_uri": model_uri, "git_commit": git_commit(),
