@@ -46,7 +46,7 @@ def save_dynamics(saved: SavedDynamics, directory: str | Path) -> Path:
     """``spec.json`` (layout, jitter) and ``weights.safetensors`` (posterior, W, b)."""
 
     def write(tmp: Path) -> None:
-        # clones: safetensors refuses views into a larger storage (Dask's unpickled tensors)
+        # packed copies: safetensors refuses strided views (a row of a column-major solution)
         tensors = {
             f"posterior.{k}": getattr(saved.model.posterior, k).detach().clone().contiguous()
             for k in GPPosterior.__dataclass_fields__

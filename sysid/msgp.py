@@ -78,6 +78,8 @@ class MSGP(PyroModule):
         check_every: steps between validation checks (and one after the last step).
         patience: checks without a new validation minimum before the selection run stops.
         init_steps: L-BFGS steps of the sparse GP-NARX that initializes the model.
+        process_noise_fraction: the share of the GP-NARX's noise variance that starts as
+            process noise; the rest starts as observation noise.
         seed: seeds the initialization.
         jitter: base relative jitter on ``K``.
     """
@@ -103,6 +105,7 @@ class MSGP(PyroModule):
         check_every: int = 10,
         patience: int = 3,
         init_steps: int = 300,
+        process_noise_fraction: float = 0.1,
         seed: int = 0,
         jitter: float = 1e-6,
     ) -> None:
@@ -112,6 +115,9 @@ class MSGP(PyroModule):
         self.init_steps, self.seed, self.jitter = init_steps, seed, jitter
         if not 0.0 <= validation_fraction < 1.0:
             raise ValueError(f"validation_fraction {validation_fraction} is not in [0, 1)")
+        if not 0.0 < process_noise_fraction < 1.0:
+            raise ValueError(f"process_noise_fraction {process_noise_fraction} is not in (0, 1)")
+        self.process_noise_fraction = process_noise_fraction
         if check_every < 1 or patience < 1:
             raise ValueError(f"check_every {check_every} and patience {patience} must be >= 1")
         self.validation_fraction, self.check_every = validation_fraction, check_every
@@ -139,12 +145,15 @@ class MSGP(PyroModule):
             raise RuntimeError("GP-NARX initialization produced no posterior")
         with torch.no_grad():
             mean_at_inducing, _ = post.predict(post.inducing)
-        half = post.noise / 2
+        # mostly observation noise: small process noise keeps the predicted states correlated
+        # over time (the thesis' reason for PR-SSM's initialization, appendix C.1.2); an even
+        # split gave dryer 0.155 (0.010) instead of 0.149 after the 50 steps
+        process = post.noise * self.process_noise_fraction
         self._set_state(
             inducing=post.inducing,
             targets=mean_at_inducing,
-            process_noise=half,
-            obs_noise=half,
+            process_noise=process,
+            obs_noise=post.noise - process,
             lengthscale=post.lengthscale,
             variance=post.variance,
         )

@@ -129,3 +129,13 @@ def test_validation_needs_a_recording_long_enough_to_split() -> None:
         model.fit([linear_system(2, 0)])
     with pytest.raises(ValueError, match="validation_fraction"):
         small_model(validation_fraction=1.0)
+
+
+def test_the_initial_noise_split() -> None:
+    data = [linear_system(40, 0, noise=0.05)]
+    model = small_model(process_noise_fraction=0.25)
+    model.initialize(data)
+    total = model.process_noise + model.obs_noise
+    torch.testing.assert_close(model.process_noise, 0.25 * total)
+    with pytest.raises(ValueError, match="process_noise_fraction"):
+        small_model(process_noise_fraction=1.0)
