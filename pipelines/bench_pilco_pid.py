@@ -15,7 +15,6 @@ from typing import Any
 
 import numpy as np
 import plotly.graph_objects as go
-import torch
 from plotly.subplots import make_subplots
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
@@ -23,7 +22,7 @@ from prefect.task_runners import ThreadPoolTaskRunner
 
 from pipelines.figures import write_html
 from pipelines.policy_registry import register_iteration
-from pipelines.runners import Runner, task_runner
+from pipelines.runners import Runner, one_torch_thread, task_runner
 from pipelines.tracking import git_commit, use_tracking_store
 from policies.bo_pid import tune_by_bayesian_optimization
 from policies.persistence import SavedDynamics, SavedPolicy
@@ -79,14 +78,10 @@ def _pilco_row(result: PilcoPidResult, config: PilcoPidConfig, seed: int, second
 def tune_job(plant: str, method: str, seed: int, store: str, max_iterations: int) -> dict[str, Any]:
     """One (method, seed): the row, the per-iteration curve and what the figures need.
 
-    Runs on one torch thread, so the numbers do not depend on the runner (as in
-    :func:`pipelines.training.train_and_evaluate`)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    Runs on one torch thread (:func:`pipelines.runners.one_torch_thread`), so the numbers do
+    not depend on the runner."""
+    with one_torch_thread():
         return _tune(plant, method, seed, store, max_iterations)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _tune(plant: str, method: str, seed: int, store: str, max_iterations: int) -> dict[str, Any]:

@@ -22,6 +22,15 @@ console = Console()
 errors = Console(stderr=True)
 
 StoreOption = Annotated[Path, typer.Option("--store", help="Parquet store folder.")]
+RunnerOption = Annotated[
+    str, typer.Option(help="sequential (this process) or dask (prefect-dask).")
+]
+WorkersOption = Annotated[int, typer.Option(help="Workers of the local Dask cluster.")]
+
+
+def _check_runner(runner: str) -> None:
+    if runner not in ("sequential", "dask"):
+        raise typer.BadParameter(f"unknown runner '{runner}' (known: sequential, dask)")
 
 
 def _fail(error: Exception) -> None:
@@ -244,10 +253,8 @@ def bench_sysid(
     json_path: Annotated[Path, typer.Option("--json", help="Output JSON file.")] = Path(
         "bench/sysid.json"
     ),
-    runner: Annotated[
-        str, typer.Option(help="sequential (this process) or dask (prefect-dask).")
-    ] = "sequential",
-    workers: Annotated[int, typer.Option(help="Workers of the local Dask cluster.")] = 2,
+    runner: RunnerOption = "sequential",
+    workers: WorkersOption = 2,
     dask_address: Annotated[
         str | None, typer.Option(help="Scheduler of an existing Dask cluster (tcp://...).")
     ] = None,
@@ -258,8 +265,7 @@ def bench_sysid(
     names = [n for part in _split_list(datasets) for n in DATASET_GROUPS.get(part, [part])]
     model_names = _split_list(models)
     _check_models(model_names)
-    if runner not in ("sequential", "dask"):
-        raise typer.BadParameter(f"unknown runner '{runner}' (known: sequential, dask)")
+    _check_runner(runner)
     seed_list = parse_seeds(seeds)
     _check_tracking()
     try:
@@ -302,10 +308,8 @@ def bench_pilco_pid_command(
     json_path: Annotated[Path, typer.Option("--json", help="Output JSON file.")] = Path(
         "bench/pilco-pid.json"
     ),
-    runner: Annotated[
-        str, typer.Option(help="sequential (this process) or dask (prefect-dask).")
-    ] = "sequential",
-    workers: Annotated[int, typer.Option(help="Workers of the local Dask cluster.")] = 2,
+    runner: RunnerOption = "sequential",
+    workers: WorkersOption = 2,
     store: StoreOption = DEFAULT_STORE,
 ) -> None:
     """PILCO-PID and Bayesian optimization from zero gains per seed: rollouts and interaction
@@ -322,8 +326,7 @@ def bench_pilco_pid_command(
     method_list = _split_list(methods)
     if unknown := [m for m in method_list if m not in ("pilco-pid", "bayes-opt")]:
         raise typer.BadParameter(f"unknown methods {unknown} (known: pilco-pid, bayes-opt)")
-    if runner not in ("sequential", "dask"):
-        raise typer.BadParameter(f"unknown runner '{runner}' (known: sequential, dask)")
+    _check_runner(runner)
     _check_tracking()
     apply_prefect_defaults()
     from pipelines.bench_pilco_pid import run_benchmark

@@ -11,9 +11,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import pyro
-import torch
 from torch import Tensor
 
+from pipelines.runners import one_torch_thread
 from sysid.data import Dataset
 from sysid.evaluate import (
     ExperimentPrediction,
@@ -75,20 +75,15 @@ def train_and_evaluate(
 ) -> TrainingResult:
     """Train one model on the training split and evaluate it on the test split.
 
-    Runs on one torch thread: the sums of a multi-threaded kernel change with the thread
-    count, and L-BFGS amplifies the last bits, so one thread keeps results identical
-    whether the grid runs sequentially, in parallel or on Dask.
+    Runs on one torch thread (:func:`pipelines.runners.one_torch_thread`), so results are
+    identical whether the grid runs sequentially, in parallel or on Dask.
 
     Raises:
         ValueError: for an unknown model or option, or test experiments shorter than the
             model's history (before training starts).
     """
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with one_torch_thread():
         return _train_and_evaluate(dataset, model_name, seed, options)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _train_and_evaluate(
