@@ -19,12 +19,12 @@ from typing import Any
 
 import numpy as np
 import plotly.graph_objects as go
-import torch
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from pipelines.figures import write_html
+from pipelines.runners import one_torch_thread
 from pipelines.tracking import git_commit, use_tracking_store
 from policies.ddopg import Ddopg, DdopgConfig, default_config
 from policies.environments import horizon_of, make_env
@@ -112,15 +112,16 @@ class PolicyGradientRow:
 
 
 def train(env_name: str, algorithm: str, seed: int, steps: int) -> LearningCurve:
-    """One run of ``algorithm`` on a fresh ``env_name`` for ``steps`` environment steps."""
-    torch.set_num_threads(1)  # runs are small; one thread each keeps parallel runs fair
-    env = make_env(env_name)
-    if algorithm == "ppo":
-        return train_ppo(env, seed, steps)
-    if algorithm == "reinforce":
-        return train_reinforce(env, seed, steps)
-    agent = Ddopg.fresh(env, ddopg_config(algorithm, env_name), seed)
-    return agent.train(steps)
+    """One run of ``algorithm`` on a fresh ``env_name`` for ``steps`` environment steps, on one
+    torch thread (runs are small; one thread each keeps parallel runs fair)."""
+    with one_torch_thread():
+        env = make_env(env_name)
+        if algorithm == "ppo":
+            return train_ppo(env, seed, steps)
+        if algorithm == "reinforce":
+            return train_reinforce(env, seed, steps)
+        agent = Ddopg.fresh(env, ddopg_config(algorithm, env_name), seed)
+        return agent.train(steps)
 
 
 @task(task_run_name="{algorithm}-{env_name}-seed{seed}", cache_policy=NO_CACHE)
