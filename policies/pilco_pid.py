@@ -117,6 +117,8 @@ class DynamicsModel:
     """``b``, ``(Dy,)``."""
     jitter: float
     """Relative jitter the GP's factorization needed."""
+    note: str | None = None
+    """Why the GP's training stopped early, if it did (:attr:`SparseGP.fit_note`)."""
 
 
 @dataclass
@@ -138,7 +140,8 @@ class Iteration:
     model: DynamicsModel
     """The dynamics model the gains were optimized on."""
     note: str | None = None
-    """Why the policy search stopped early, if it did (a non-finite cost, say)."""
+    """Why the model's training or the policy search stopped early, if one did (a non-finite
+    cost, say)."""
 
 
 @dataclass
@@ -190,7 +193,11 @@ def fit_dynamics(rollouts: list[Rollout], config: PilcoPidConfig) -> DynamicsMod
             **{k: getattr(posterior, k).detach() for k in GPPosterior.__dataclass_fields__}
         )
     return DynamicsModel(
-        detached.rescaled(x_scale, d_scale), coef[:-1].T.contiguous(), coef[-1], gp.last_jitter
+        detached.rescaled(x_scale, d_scale),
+        coef[:-1].T.contiguous(),
+        coef[-1],
+        gp.last_jitter,
+        gp.fit_note,
     )
 
 
@@ -387,7 +394,7 @@ def run_pilco_pid(
             rollout=rollout,
             jitter=model.jitter,
             model=model,
-            note=note,
+            note="; ".join(n for n in (model.note, note) if n) or None,
         )
         result.iterations.append(iteration)
         if callback is not None:

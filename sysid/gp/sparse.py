@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -15,6 +16,10 @@ from sysid.gp.kernels import SquaredExponential, se_covariance
 from sysid.gp.linalg import jitter_cholesky
 
 Callback = Callable[[int, dict[str, float]], None]
+
+
+class _NonFiniteEvaluation(Exception):
+    """A training evaluation left the floating-point range (ends the search)."""
 
 
 @dataclass(frozen=True)
@@ -113,6 +118,8 @@ class SparseGP(PyroModule):
         self.base_jitter = base_jitter
         self.last_jitter = 0.0
         """Total relative jitter on ``Kzz`` in the last factorization (base plus escalation)."""
+        self.fit_note: str | None = None
+        """Why the last :meth:`fit` stopped early (``None``: it did not)."""
 
     def _factors(self, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         """Shared pieces of likelihood and posterior: Lz, V, Lambda, La, c (per output)."""
@@ -188,23 +195,30 @@ class SparseGP(PyroModule):
                 irrelevant inputs from growing without bound (``l^2`` overflows near 1e154).
             callback: called as ``callback(evaluation, {"loss": ..., "jitter": ...})``.
 
+        An evaluation whose kernel matrices or loss are not finite (the line search of a step
+        the power-30 curbs made huge) restores the parameters of the best finite evaluation
+        and restarts L-BFGS there with a fresh memory and the evaluations left, twice at most;
+        a ``RuntimeWarning`` is issued and :attr:`fit_note` says so.
+
         Returns:
-            The loss (negative log marginal likelihood per datum) at each evaluation.
+            The loss (negative log marginal likelihood per datum) at each finite evaluation.
+
+        Raises:
+            FloatingPointError: when the first evaluation is not finite.
         """
-        optimizer = torch.optim.LBFGS(
-            self.parameters(),
-            lr=1.0,
-            max_iter=num_steps,
-            history_size=50,
-            tolerance_grad=1e-9,
-            tolerance_change=1e-12,
-            line_search_fn="strong_wolfe",
-        )
+        budget = num_steps * 5 // 4  # L-BFGS' own evaluation cap for max_iter=num_steps
         losses: list[float] = []
+        best: list[Tensor] = []  # the parameters of the lowest finite loss
+        self.fit_note = None
 
         def closure() -> Tensor:
-            optimizer.zero_grad()
-            loss = -self.log_marginal_likelihood(x, y) / x.shape[0]
+            self.zero_grad()
+            try:
+                loss = -self.log_marginal_likelihood(x, y) / x.shape[0]
+            except ValueError as error:  # a kernel matrix with NaN/Inf entries
+                if not losses:
+                    raise
+                raise _NonFiniteEvaluation(str(error)) from error
             if snr_max is not None:
                 log_snr = 0.5 * (self.kernel.variance / self.noise).log()
                 loss = loss + ((log_snr / math.log(snr_max)) ** 30).sum()
@@ -212,12 +226,42 @@ class SparseGP(PyroModule):
                 log_ratio = (self.kernel.lengthscale / x.std(0).clamp_min(1e-12)).log()
                 loss = loss + ((log_ratio / math.log(lengthscale_max)) ** 30).sum()
             if not torch.isfinite(loss):
-                raise FloatingPointError(f"GP training diverged at evaluation {len(losses)}")
+                if not losses:
+                    raise FloatingPointError("GP training: the first evaluation is not finite")
+                raise _NonFiniteEvaluation("the loss is not finite")
             loss.backward()  # type: ignore[no-untyped-call]
             losses.append(float(loss.detach()))
+            if losses[-1] <= min(losses):
+                best[:] = [p.detach().clone() for p in self.parameters()]
             if callback is not None:
                 callback(len(losses) - 1, {"loss": losses[-1], "jitter": self.last_jitter})
             return loss
 
-        optimizer.step(closure)  # type: ignore[no-untyped-call]
+        failures: list[str] = []
+        while len(failures) < 3 and len(losses) < budget:
+            optimizer = torch.optim.LBFGS(
+                self.parameters(),
+                lr=1.0,
+                max_iter=num_steps,
+                max_eval=budget - len(losses),
+                history_size=50,
+                tolerance_grad=1e-9,
+                tolerance_change=1e-12,
+                line_search_fn="strong_wolfe",
+            )
+            try:
+                optimizer.step(closure)  # type: ignore[no-untyped-call]
+                break
+            except _NonFiniteEvaluation as failure:
+                failures.append(f"evaluation {len(losses)}: {failure}")
+                with torch.no_grad():
+                    for parameter, value in zip(self.parameters(), best, strict=True):
+                        parameter.copy_(value)
+        if failures:
+            self.fit_note = (
+                f"GP training left the floating-point range ({'; '.join(failures)}); "
+                f"restarted from the best finite parameters, final loss {min(losses):.6g} "
+                f"after {len(losses)} evaluations"
+            )
+            warnings.warn(self.fit_note, RuntimeWarning, stacklevel=2)
         return losses

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import pytest
 import torch
 
 from sysid.gp import GPPosterior, SparseGP, jitter_cholesky, moment_match
+from tests.conftest import REPO
 
 
 def random_posterior(seed: int, dim: int, outputs: int, inducing: int = 15) -> GPPosterior:
@@ -127,6 +131,33 @@ def test_training_increases_the_evidence() -> None:
     assert losses[-1] < losses[0] - 0.5
     mean, _ = gp.posterior(x, y).predict(x)
     assert (mean - torch.sin(2 * x)).pow(2).mean().sqrt() < 0.1
+
+
+def test_training_that_leaves_the_float_range_restarts_from_the_best_parameters() -> None:
+    """Captured data (tests/data/gp_fit_leaves_float_range.npz): the standardized regressors
+    ``(79, 14)``, output changes ``(79, 2)`` and initial inducing inputs of PILCO-PID's
+    ``fit_dynamics`` on cartpole-lag, seed 1, second iteration, from a 2026-12-14 experiment
+    with a wider start belief. At evaluation 28 the line search of a step the curbs made huge
+    reaches lengthscales of e^-217, where the kernel matrices hold NaN; fit used to raise."""
+    data = np.load(REPO / "tests" / "data" / "gp_fit_leaves_float_range.npz")
+    x, y, z = (torch.as_tensor(data[k]) for k in ("x", "y", "inducing"))
+    gp = SparseGP(z.clone(), 2, noise=0.1, lengthscale=1.0)
+    with pytest.warns(RuntimeWarning, match="left the floating-point range"):
+        losses = gp.fit(x, y, num_steps=100, snr_max=500.0, lengthscale_max=100.0)
+    assert gp.fit_note is not None and "evaluation 28" in gp.fit_note
+    assert len(losses) == 125  # the restart used the evaluations left
+    assert all(torch.isfinite(p).all() for p in gp.parameters())
+    assert losses[-1] == min(losses) < losses[27] < losses[0]
+    mean, var = gp.posterior(x, y).predict(x)
+    assert torch.isfinite(mean).all() and (var > 0).all()
+
+
+def test_training_refuses_a_first_evaluation_that_is_not_finite() -> None:
+    x = torch.linspace(0, 1, 10, dtype=torch.float64)[:, None]
+    y = torch.ones(10, 1, dtype=torch.float64)
+    y[3] = math.nan
+    with pytest.raises(FloatingPointError, match="first evaluation"):
+        SparseGP(x[:4].clone(), 1).fit(x, y, num_steps=5)
 
 
 def test_rescaled_posterior_predicts_in_the_new_units() -> None:
