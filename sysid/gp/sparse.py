@@ -19,7 +19,7 @@ Callback = Callable[[int, dict[str, float]], None]
 
 
 class _NonFiniteEvaluation(Exception):
-    """A training evaluation left the floating-point range (ends the search)."""
+    """A training evaluation left the floating-point range (the search restarts)."""
 
 
 @dataclass(frozen=True)
@@ -119,7 +119,8 @@ class SparseGP(PyroModule):
         self.last_jitter = 0.0
         """Total relative jitter on ``Kzz`` in the last factorization (base plus escalation)."""
         self.fit_note: str | None = None
-        """Why the last :meth:`fit` stopped early (``None``: it did not)."""
+        """Evaluations of the last :meth:`fit` that left the floating-point range, and the restarts
+        (``None``: none did)."""
 
     def _factors(self, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         """Shared pieces of likelihood and posterior: Lz, V, Lambda, La, c (per output)."""
@@ -215,7 +216,7 @@ class SparseGP(PyroModule):
             self.zero_grad()
             try:
                 loss = -self.log_marginal_likelihood(x, y) / x.shape[0]
-            except ValueError as error:  # a kernel matrix with NaN/Inf entries
+            except ValueError as error:  # Kzz with NaN/Inf entries, or not PD at the largest jitter
                 if not losses:
                     raise
                 raise _NonFiniteEvaluation(str(error)) from error
@@ -260,7 +261,7 @@ class SparseGP(PyroModule):
         if failures:
             self.fit_note = (
                 f"GP training left the floating-point range ({'; '.join(failures)}); "
-                f"restarted from the best finite parameters, final loss {min(losses):.6g} "
+                f"restarted from the best finite parameters; best loss {min(losses):.6g} "
                 f"after {len(losses)} evaluations"
             )
             warnings.warn(self.fit_note, RuntimeWarning, stacklevel=2)
