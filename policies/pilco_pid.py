@@ -118,7 +118,7 @@ class DynamicsModel:
     jitter: float
     """Relative jitter the GP's factorization needed."""
     note: str | None = None
-    """Why the GP's training stopped early, if it did (:attr:`SparseGP.fit_note`)."""
+    """The GP training's :attr:`SparseGP.fit_note` (non-finite evaluations, restarts), if any."""
 
 
 @dataclass
@@ -140,8 +140,8 @@ class Iteration:
     model: DynamicsModel
     """The dynamics model the gains were optimized on."""
     note: str | None = None
-    """Why the model's training or the policy search stopped early, if one did (a non-finite
-    cost, say)."""
+    """The model training's restarts (:attr:`DynamicsModel.note`) and why the policy search
+    stopped early (a non-finite cost, say), if either happened."""
 
 
 @dataclass
