@@ -101,6 +101,8 @@ def record_training(
         mlflow.log_metrics({k: v for k, v in scores.items() if v is not None})
         if row.failure is not None:
             mlflow.set_tag("failure", row.failure)
+        if row.note is not None:
+            mlflow.set_tag("note", row.note)
         with tempfile.TemporaryDirectory(prefix="deft-run-") as folder:
             tmp = Path(folder)
             title = f"{row.dataset}: {row.model} (seed {row.seed})"

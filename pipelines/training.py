@@ -46,6 +46,9 @@ class BenchmarkRow:
     seconds_per_1000_iterations: float | None
     failure: str | None = None
     """Why the free simulation has no metrics (it left the floating-point range)."""
+    note: str | None = None
+    """What the training had to recover from (a GP fit restarted after a non-finite
+    evaluation), if anything."""
 
 
 @dataclass
@@ -116,6 +119,6 @@ def _train_and_evaluate(
         dataset.name, model_name, seed,
         score.rmse if score else None, score.nll if score else None,
         score.coverage95 if score else None,
-        train_seconds, predict_seconds, iterations, speed, failure,
+        train_seconds, predict_seconds, iterations, speed, failure, model.fit_note,
     )  # fmt: skip
     return TrainingResult(row, spec, configuration, model.state_tensors(), curve, predictions)

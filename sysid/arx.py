@@ -26,6 +26,8 @@ class ARX:
         ridge: Tikhonov regularization of the normal equations (relative to N).
     """
 
+    fit_note: str | None = None  # least squares has nothing to recover from
+
     def __init__(self, history_u: int, history_y: int, *, ridge: float = 1e-8) -> None:
         self.history_u, self.history_y, self.ridge = history_u, history_y, ridge
         self.weights: Tensor | None = None  # (D + 1, Dy)

@@ -26,6 +26,11 @@ class SysidModel(Simulator, Protocol):
 
     def state_tensors(self) -> dict[str, Tensor]: ...
 
+    @property
+    def fit_note(self) -> str | None:
+        """What the last fit had to recover from (a GP training restart), if anything."""
+        ...
+
     def load_state_tensors(
         self, tensors: dict[str, Tensor], input_dim: int, output_dim: int
     ) -> None: ...

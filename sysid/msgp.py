@@ -118,6 +118,8 @@ class MSGP(PyroModule):
         if not 0.0 < process_noise_fraction < 1.0:
             raise ValueError(f"process_noise_fraction {process_noise_fraction} is not in (0, 1)")
         self.process_noise_fraction = process_noise_fraction
+        self.fit_note: str | None = None
+        """The GP-NARX initialization's training restarts (:attr:`GPNARX.fit_note`), if any."""
         if check_every < 1 or patience < 1:
             raise ValueError(f"check_every {check_every} and patience {patience} must be >= 1")
         self.validation_fraction, self.check_every = validation_fraction, check_every
@@ -140,6 +142,7 @@ class MSGP(PyroModule):
             seed=self.seed,
         )
         narx.fit(recordings)
+        self.fit_note = narx.fit_note
         post = narx.posterior
         if post is None:
             raise RuntimeError("GP-NARX initialization produced no posterior")

@@ -85,6 +85,11 @@ class GPNARX:
         """Number of given outputs a simulation starts from, ``max(L_u, L_y)``."""
         return max(self.history_u, self.history_y)
 
+    @property
+    def fit_note(self) -> str | None:
+        """The GP training's restarts after non-finite evaluations (:attr:`SparseGP.fit_note`)."""
+        return self.gp.fit_note if self.gp is not None else None
+
     def fit(self, recordings: list[Recording], *, callback: Callback | None = None) -> list[float]:
         """Train on normalized recordings; returns the loss trace.
 

@@ -364,6 +364,8 @@ class PRSSM:
             model; see :func:`stratified_picks` for what both measured.
     """
 
+    fit_note: str | None = None  # training divergence raises instead (FloatingPointError)
+
     def __init__(
         self,
         window: int,

@@ -38,8 +38,10 @@ def test_benchmark_outputs(tmp_path: Path) -> None:
             "iterations",
             "seconds_per_1000_iterations",
             "failure",
+            "note",
         }
         assert row["rmse"] > 0 and 0 <= row["coverage95"] <= 1
+        assert row["note"] is None  # no GP fit had to restart
     gp = [r for r in saved["rows"] if r["model"] == "gp-narx"]
     assert max(r["rmse"] for r in gp) < 0.5  # Table 1: GP-NARX 0.157 on system 3
     summary = {(s["dataset"], s["model"]): s for s in saved["summary"]}
