@@ -188,12 +188,9 @@ def fit_dynamics(rollouts: list[Rollout], config: PilcoPidConfig) -> DynamicsMod
     gp = SparseGP(xs[chosen].clone(), dy, noise=0.1, lengthscale=1.0)
     gp.fit(xs, ds, num_steps=config.gp_steps, snr_max=500.0, lengthscale_max=100.0)
     with torch.no_grad():
-        posterior = gp.posterior(xs, ds)
-        detached = GPPosterior(
-            **{k: getattr(posterior, k).detach() for k in GPPosterior.__dataclass_fields__}
-        )
+        posterior = gp.posterior(xs, ds).detached()
     return DynamicsModel(
-        detached.rescaled(x_scale, d_scale),
+        posterior.rescaled(x_scale, d_scale),
         coef[:-1].T.contiguous(),
         coef[-1],
         gp.last_jitter,

@@ -112,7 +112,7 @@ class GPNARX:
             callback=callback,
         )
         with torch.no_grad():
-            self.posterior = _detached(self.gp.posterior(x, y))
+            self.posterior = self.gp.posterior(x, y).detached()
         return losses
 
     def state_tensors(self) -> dict[str, Tensor]:
@@ -162,9 +162,3 @@ class GPNARX:
         x, _ = regressors(u, y, self.history_u, self.history_y)
         mean, var = self.posterior.predict(x)
         return Predictive(mean=mean, var=var + self.posterior.noise)
-
-
-def _detached(posterior: GPPosterior) -> GPPosterior:
-    return GPPosterior(
-        **{k: getattr(posterior, k).detach() for k in posterior.__dataclass_fields__}
-    )

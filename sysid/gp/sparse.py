@@ -60,6 +60,10 @@ class GPPosterior:
         reduce = ((k @ self.precision) * k).sum(-1).T
         return mean, (self.variance[None, :] - reduce).clamp_min(1e-12)
 
+    def detached(self) -> GPPosterior:
+        """The same predictor cut from the autograd graph of its training."""
+        return GPPosterior(**{k: getattr(self, k).detach() for k in self.__dataclass_fields__})
+
     def rescaled(self, input_scale: Tensor, output_scale: Tensor) -> GPPosterior:
         """The same GP for inputs ``x * input_scale`` ``(D,)`` and outputs
         ``f * output_scale`` ``(E,)``: exact for the SE kernel (a GP trained on standardized

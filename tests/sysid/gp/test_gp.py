@@ -25,7 +25,7 @@ def random_posterior(seed: int, dim: int, outputs: int, inducing: int = 15) -> G
         )
         gp.kernel.variance = 0.5 + torch.rand(outputs, generator=g, dtype=torch.float64)
         post = gp.posterior(x, y)
-    return GPPosterior(**{k: getattr(post, k).detach() for k in post.__dataclass_fields__})
+    return post.detached()
 
 
 @pytest.mark.parametrize(("seed", "dim", "outputs"), [(0, 1, 1), (1, 3, 2), (2, 4, 3), (3, 2, 2)])
