@@ -24,8 +24,11 @@ class ManifestRow(TypedDict):
     rows: int
     sha256: str
     status: str
-    """``written``, ``unchanged`` or ``failed``."""
+    """``written`` (new), ``replaced`` (other bytes were stored under the name),
+    ``unchanged`` or ``failed``."""
     error: str
+    previous_sha256: str
+    """For ``replaced``, the digest of the dataset it replaced; empty otherwise."""
 
 
 class IngestFailed(Exception):
@@ -66,7 +69,12 @@ def ingest_dataset(name: str, entry: dict[str, Any], raw_root: str, store: str) 
     dataset = build_dataset(name, entry, raw_root)
     result = write_dataset(dataset, store)
     return ManifestRow(
-        dataset=name, rows=result.rows, sha256=result.sha256, status=result.status, error=""
+        dataset=name,
+        rows=result.rows,
+        sha256=result.sha256,
+        status=result.status,
+        error="",
+        previous_sha256=result.previous_sha256,
     )
 
 
@@ -97,7 +105,14 @@ def ingest(entries: dict[str, dict[str, Any]], store: str, raw_root: str) -> lis
         else:
             error = future.state.result(raise_on_failure=False)
             manifest.append(
-                ManifestRow(dataset=name, rows=0, sha256="", status="failed", error=str(error))
+                ManifestRow(
+                    dataset=name,
+                    rows=0,
+                    sha256="",
+                    status="failed",
+                    error=str(error),
+                    previous_sha256="",
+                )
             )
     if any(row["status"] == "failed" for row in manifest):
         raise IngestFailed(manifest)

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rich.table import Table
 
-from pipelines.ingest import ManifestRow
+if TYPE_CHECKING:  # the ingest flow imports Prefect: keep `deft datasets list` fast
+    from pipelines.ingest import ManifestRow
 
 
 def _samples(description: dict[str, Any], split: str) -> int:
@@ -94,5 +95,7 @@ def manifest_table(manifest: Sequence[ManifestRow]) -> Table:
         table.add_column(header, justify="right" if header == "rows" else "left")
     for row in manifest:
         detail = row["sha256"][:16] if row["status"] != "failed" else row["error"]
+        if row["status"] == "replaced":
+            detail += f" (was {row['previous_sha256'][:16] or 'incomplete'})"
         table.add_row(row["dataset"], row["status"], str(row["rows"]), detail)
     return table

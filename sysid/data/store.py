@@ -8,19 +8,30 @@ experiments with provenance) sits as JSON under the schema metadata key
 ``deft``, identical in every split file.
 
 Writes are atomic per dataset: the new ``dataset=NAME`` folder is written
-beside the old one under a dot-prefixed name (ignored by pyarrow and DuckDB)
-and swapped in by renames, so readers see the old or the new dataset, never a
-mix. A write whose bytes equal what is stored touches nothing.
+beside the old one as ``.tmp-NAME-TOKEN`` and swapped in by renames (the old
+folder goes aside as ``.old-NAME-TOKEN`` until the new one is in), so readers
+see the old or the new dataset, never a mix. TOKEN is 12 hex digits and those
+folders are found by matching the whole name, so one dataset's write never
+touches the folders of another whose name it prefixes. Writers and readers of
+one dataset take a lock on the file ``.lock-NAME`` (exclusive to write,
+shared to read). A backup left by a kill mid-swap is put back by the next
+write or read of its dataset. Dot-prefixed names are ignored by pyarrow and
+DuckDB. A write whose bytes equal what is stored touches nothing; a write
+re-reads what it swapped in before it reports it.
 """
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import io
 import json
 import os
+import re
 import shutil
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -43,17 +54,22 @@ from sysid.data.experiment import (
 FORMAT = "deft-dataset/1"
 METADATA_KEY = b"deft"
 PART_FILE = "part-0.parquet"
+_TOKEN = "[0-9a-f]{12}"
 
 
 @dataclass(frozen=True)
 class WriteResult:
     """What :func:`write_dataset` did."""
 
-    status: Literal["written", "unchanged"]
+    status: Literal["written", "replaced", "unchanged"]
+    """``written``: a new dataset; ``replaced``: other bytes were stored under the name;
+    ``unchanged``: the same bytes were."""
     rows: int
     """Samples over all splits."""
     sha256: str
     """Digest over the stored split files, in split order."""
+    previous_sha256: str = ""
+    """For ``replaced``, the digest of the dataset it replaced (empty when it was incomplete)."""
 
 
 def dataset_dir(store: Path, name: str) -> Path:
@@ -139,21 +155,99 @@ def _digest(files: dict[Split, bytes]) -> str:
     return h.hexdigest()
 
 
+def _aside(store: Path, kind: str, name: str) -> list[Path]:
+    """A dataset's own ``.tmp-NAME-TOKEN`` or ``.old-NAME-TOKEN`` folders.
+
+    The whole folder name must match, so ``NAME`` cannot stand for a longer name it prefixes.
+    """
+    pattern = re.compile(re.escape(f".{kind}-{name}-") + _TOKEN)
+    return [p for p in store.iterdir() if pattern.fullmatch(p.name)] if store.is_dir() else []
+
+
+@contextmanager
+def _locked(store: Path, name: str, *, shared: bool = False) -> Iterator[None]:
+    """Hold the dataset's lock: exclusive for writers, shared for readers.
+
+    A reader of a store it may not write (no lock file, read-only) reads without the lock.
+    """
+    path = store / f".lock-{name}"
+    try:
+        handle = open(path, "rb" if shared else "a+b")  # noqa: SIM115 (closed below)
+    except OSError:
+        if not shared:
+            raise
+        yield
+        return
+    with handle:
+        fcntl.flock(handle.fileno(), fcntl.LOCK_SH if shared else fcntl.LOCK_EX)
+        yield
+
+
 def _recover(store: Path, name: str) -> None:
-    """Put back a dataset folder left aside by a swap that was interrupted."""
+    """Put back a dataset folder left aside by an interrupted swap; drop stale folders.
+
+    Call with the dataset's exclusive lock held.
+    """
     final = dataset_dir(store, name)
-    leftovers = sorted(store.glob(f".old-{name}-*"))
-    if not final.exists() and leftovers:
-        os.rename(leftovers[-1], final)
-        leftovers = leftovers[:-1]
-    for path in [*leftovers, *store.glob(f".tmp-{name}-*")]:
+    backups = sorted(_aside(store, "old", name), key=lambda p: p.lstat().st_ctime_ns)
+    if not final.exists() and backups:
+        os.rename(backups[-1], final)  # the latest; under the lock only one swap is cut short
+        backups = backups[:-1]
+    for path in [*backups, *_aside(store, "tmp", name)]:
         shutil.rmtree(path, ignore_errors=True)
+
+
+def _restore_if_aside(store: Path, name: str) -> None:
+    """For readers: put back the dataset when only its backup is there."""
+    if not dataset_dir(store, name).exists() and _aside(store, "old", name):
+        with _locked(store, name):
+            _recover(store, name)
 
 
 def _stored_files(final: Path) -> dict[str, bytes]:
     return {
         str(p.relative_to(final)): p.read_bytes() for p in sorted(final.rglob("*")) if p.is_file()
     }
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _swap_in(store: Path, name: str, wanted: dict[str, bytes]) -> None:
+    """Write ``wanted`` (relative path -> bytes) as the dataset's folder, atomically.
+
+    Raises:
+        OSError: when a file is missing or differs after the swap.
+    """
+    final = dataset_dir(store, name)
+    token = uuid.uuid4().hex[:12]
+    tmp = store / f".tmp-{name}-{token}"
+    try:
+        for relative, data in wanted.items():
+            path = tmp / relative
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with open(path, "wb") as handle:
+                handle.write(data)
+                handle.flush()
+                os.fsync(handle.fileno())
+        if final.exists():
+            old = store / f".old-{name}-{token}"
+            os.rename(final, old)
+            os.rename(tmp, final)
+            shutil.rmtree(old)
+        else:
+            os.rename(tmp, final)
+        _fsync_dir(store)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    stored = _stored_files(final)
+    if bad := sorted(r for r, data in wanted.items() if stored.get(r) != data):
+        raise OSError(f"{final}: after the swap {bad} are missing or differ from what was written")
 
 
 def write_dataset(dataset: Dataset, store: str | Path) -> WriteResult:
@@ -164,37 +258,31 @@ def write_dataset(dataset: Dataset, store: str | Path) -> WriteResult:
         store: store root folder; created if missing.
 
     Returns:
-        Whether files were written, the number of rows and the content digest.
+        Whether files were written (or replaced others), the number of rows and the
+        content digests.
+
+    Raises:
+        OSError: on I/O errors, or when what was swapped in does not read back as written.
     """
     store = Path(store)
     store.mkdir(parents=True, exist_ok=True)
-    _recover(store, dataset.name)
     files = encode(dataset)
     wanted = {f"split={split}/{PART_FILE}": data for split, data in files.items()}
     rows = sum(e.num_samples for e in dataset.experiments)
     final = dataset_dir(store, dataset.name)
-    if final.is_dir() and _stored_files(final) == wanted:
-        return WriteResult("unchanged", rows, _digest(files))
-    token = uuid.uuid4().hex[:12]
-    tmp = store / f".tmp-{dataset.name}-{token}"
+    with _locked(store, dataset.name):
+        _recover(store, dataset.name)
+        stored = _stored_files(final) if final.is_dir() else None
+        if stored == wanted:
+            return WriteResult("unchanged", rows, _digest(files))
+        _swap_in(store, dataset.name, wanted)
+    if stored is None:
+        return WriteResult("written", rows, _digest(files))
     try:
-        for relative, data in wanted.items():
-            path = tmp / relative
-            path.parent.mkdir(parents=True, exist_ok=True)
-            with open(path, "wb") as handle:
-                handle.write(data)
-                handle.flush()
-                os.fsync(handle.fileno())
-        if final.exists():
-            old = store / f".old-{dataset.name}-{token}"
-            os.rename(final, old)
-            os.rename(tmp, final)
-            shutil.rmtree(old)
-        else:
-            os.rename(tmp, final)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return WriteResult("written", rows, _digest(files))
+        previous = _digest({split: stored[f"split={split}/{PART_FILE}"] for split in SPLITS})
+    except KeyError:  # the replaced folder was incomplete
+        previous = ""
+    return WriteResult("replaced", rows, _digest(files), previous)
 
 
 def stored_sha256(store: str | Path, name: str) -> str:
@@ -203,31 +291,37 @@ def stored_sha256(store: str | Path, name: str) -> str:
     Raises:
         DataError: when the dataset is not in the store.
     """
-    folder = dataset_dir(Path(store), name)
+    store = Path(store)
+    folder = dataset_dir(store, name)
+    _restore_if_aside(store, name)
     try:
-        files = {split: (folder / f"split={split}" / PART_FILE).read_bytes() for split in SPLITS}
+        with _locked(store, name, shared=True):
+            files = {s: (folder / f"split={s}" / PART_FILE).read_bytes() for s in SPLITS}
     except OSError as error:
         raise DataError(folder, f"no dataset '{name}' in store {store}: {error}") from error
     return _digest(files)
 
 
 def list_datasets(store: str | Path) -> list[str]:
-    """Names of the datasets in the store, sorted."""
+    """Names of the datasets in the store, sorted (a dataset left aside by a kill is put back)."""
     root = Path(store)
     if not root.is_dir():
         return []
+    aside = re.compile(r"\.old-(?P<name>.+)-" + _TOKEN)
+    for path in root.iterdir():
+        if match := aside.fullmatch(path.name):
+            _restore_if_aside(root, match["name"])
+    return _names(root)
+
+
+def _names(root: Path) -> list[str]:
     return sorted(p.name.removeprefix("dataset=") for p in root.glob("dataset=*") if p.is_dir())
 
 
-def read_description(store: str | Path, name: str) -> dict[str, Any]:
-    """The JSON description stored with a dataset (channels, protocol, experiments).
-
-    Raises:
-        DataError: when the dataset is missing or its files carry no Deft metadata.
-    """
-    path = dataset_dir(Path(store), name) / "split=train" / PART_FILE
+def _read_description(store: Path, name: str) -> dict[str, Any]:
+    path = dataset_dir(store, name) / "split=train" / PART_FILE
     if not path.is_file():
-        known = ", ".join(list_datasets(store)) or "none"
+        known = ", ".join(_names(store) if store.is_dir() else []) or "none"
         raise DataError(path, f"no dataset '{name}' in store {store} (datasets: {known})")
     try:
         metadata = pq.read_schema(path).metadata or {}
@@ -243,6 +337,18 @@ def read_description(store: str | Path, name: str) -> dict[str, Any]:
     return description
 
 
+def read_description(store: str | Path, name: str) -> dict[str, Any]:
+    """The JSON description stored with a dataset (channels, protocol, experiments).
+
+    Raises:
+        DataError: when the dataset is missing or its files carry no Deft metadata.
+    """
+    store = Path(store)
+    _restore_if_aside(store, name)
+    with _locked(store, name, shared=True):
+        return _read_description(store, name)
+
+
 def _matrix(columns: list[np.ndarray], length: int) -> np.ndarray:
     return np.column_stack(columns) if columns else np.empty((length, 0))
 
@@ -253,14 +359,17 @@ def read_dataset(store: str | Path, name: str) -> Dataset:
     Raises:
         DataError: when the dataset is missing or its files are inconsistent.
     """
-    description = read_description(store, name)
+    store = Path(store)
+    _restore_if_aside(store, name)
+    with _locked(store, name, shared=True):  # all split files of one version
+        description = _read_description(store, name)
+        tables = {
+            split: pq.read_table(dataset_dir(store, name) / f"split={split}" / PART_FILE)
+            for split in SPLITS
+        }
     channels = [Channel(c["name"], c["role"], c["unit"]) for c in description["channels"]]
     inputs = tuple(c for c in channels if c.role == "input")
     outputs = tuple(c for c in channels if c.role == "output")
-    tables = {
-        split: pq.read_table(dataset_dir(Path(store), name) / f"split={split}" / PART_FILE)
-        for split in SPLITS
-    }
     experiments = []
     for meta in description["experiments"]:
         table = tables[meta["split"]]

@@ -7,8 +7,10 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from rich.console import Console
 
 from pipelines.ingest import IngestFailed, ingest
+from pipelines.tables import manifest_table
 from sysid.data import load_catalog, store
 from tests.conftest import CATALOG, RAW, snapshot
 from tests.sysid.data.test_catalog import EXPECTED
@@ -57,3 +59,18 @@ def test_io_errors_are_retried(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) 
     monkeypatch.setattr(store.os, "rename", flaky_rename)
     manifest = ingest({"furnace": load_catalog(CATALOG)["furnace"]}, str(tmp_path), str(RAW))
     assert manifest[0]["status"] == "written" and calls["n"] == 2
+
+
+def test_reingest_under_an_existing_name_reports_replaced(tmp_path: Path) -> None:
+    furnace = load_catalog(CATALOG)["furnace"]
+    first = ingest({"furnace": furnace}, str(tmp_path), str(RAW))[0]
+    other = {**furnace, "split": {"train": 200, "test": 96}}
+    row = ingest({"furnace": other}, str(tmp_path), str(RAW))[0]
+    assert row["status"] == "replaced" and row["rows"] == 296
+    assert row["previous_sha256"] == first["sha256"] != row["sha256"]
+    assert row["sha256"] == store.stored_sha256(tmp_path, "furnace")
+    console = Console(width=200, record=True)
+    console.print(manifest_table([first, row]))
+    text = console.export_text()
+    assert f"replaced │  296 │ {row['sha256'][:16]} (was {first['sha256'][:16]})" in text
+    assert first["status"] == "written" and first["previous_sha256"] == ""

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import duckdb
@@ -14,9 +16,15 @@ import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 import pytest
 
-from sysid.data import Dataset, read_dataset, write_dataset
-from sysid.data.store import METADATA_KEY, list_datasets, read_description
-from tests.conftest import snapshot
+from sysid.data import DataError, Dataset, Protocol, read_dataset, write_dataset
+from sysid.data.store import (
+    METADATA_KEY,
+    PART_FILE,
+    list_datasets,
+    read_description,
+    stored_sha256,
+)
+from tests.conftest import make_experiment, snapshot
 
 
 def test_round_trip_preserves_values_channels_and_metadata(
@@ -84,7 +92,7 @@ def test_swap_interrupted_between_renames_is_recovered(
     write_dataset(small_dataset, tmp_path)
     before = snapshot(tmp_path / "dataset=small")
     os.rename(
-        tmp_path / "dataset=small", tmp_path / ".old-small-abc"
+        tmp_path / "dataset=small", tmp_path / ".old-small-0123456789ab"
     )  # as a crash mid-swap leaves it
     assert write_dataset(small_dataset, tmp_path).status == "unchanged"
     assert snapshot(tmp_path / "dataset=small") == before
@@ -110,3 +118,141 @@ def test_missing_dataset_names_the_store(tmp_path: Path) -> None:
 
     with pytest.raises(DataError, match="no dataset 'nope' in store"):
         read_dataset(tmp_path, "nope")
+
+
+PREFIXED = ("synthetic4", "synthetic4-published")  # one name a prefix of the other
+
+
+def versioned(name: str, version: int) -> Dataset:
+    """A small dataset whose bytes differ per version, so every write swaps folders."""
+    experiments = (
+        make_experiment(seed=version),
+        make_experiment("test", "test", 10, seed=version + 1000),
+    )
+    return Dataset(name, experiments, Protocol(history_u=2, history_y=3))
+
+
+def same(a: Dataset, b: Dataset) -> bool:
+    """Equal experiment names and values."""
+    return [e.name for e in a.experiments] == [e.name for e in b.experiments] and all(
+        np.array_equal(getattr(x, f), getattr(y, f))
+        for x, y in zip(a.experiments, b.experiments, strict=True)
+        for f in ("t", "u", "y")
+    )
+
+
+def problems(store: Path, expected: Dataset) -> list[str]:
+    """What is wrong with a stored dataset compared with what was written (empty: intact)."""
+    folder = store / f"dataset={expected.name}"
+    missing = [s for s in ("train", "test") if not (folder / f"split={s}" / PART_FILE).is_file()]
+    if missing:
+        return [f"{expected.name}: split file(s) {missing} missing"]
+    if not same(read_dataset(store, expected.name), expected):
+        return [f"{expected.name}: read back differs from what was written"]
+    return []
+
+
+def test_parallel_writes_of_prefix_named_datasets_stay_intact(tmp_path: Path) -> None:
+    # Two threads, 100 writes each, a new version every time: cleaning up 'synthetic4' once
+    # removed the folders of 'synthetic4-published' (a name-prefix match) mid-write.
+    barrier = threading.Barrier(len(PREFIXED))
+
+    def writer(name: str) -> list[str]:
+        barrier.wait()
+        broken = []
+        for version in range(100):
+            dataset = versioned(name, version)
+            try:
+                status = write_dataset(dataset, tmp_path).status
+            except OSError as error:
+                broken.append(f"{name} version {version}: {error!r}")
+                continue
+            if status == "unchanged":
+                broken.append(f"{name} version {version}: a new version reported unchanged")
+            broken += [f"version {version}: {p}" for p in problems(tmp_path, dataset)]
+        return broken
+
+    with ThreadPoolExecutor(len(PREFIXED)) as pool:
+        broken = [p for result in pool.map(writer, PREFIXED) for p in result]
+    assert not broken, f"{len(broken)} of 200 writes broken, first: {broken[:3]}"
+    assert sorted(p.name for p in tmp_path.iterdir() if p.is_dir()) == [
+        "dataset=synthetic4",
+        "dataset=synthetic4-published",
+    ]
+
+
+@pytest.mark.parametrize("token", ["0123456789ab"])
+def test_backup_left_by_a_kill_is_restored_for_its_own_dataset_only(
+    tmp_path: Path, token: str
+) -> None:
+    a, b = (versioned(name, 0) for name in PREFIXED)
+    write_dataset(a, tmp_path)
+    write_dataset(b, tmp_path)
+    files_b = snapshot(tmp_path / f"dataset={b.name}")
+    backup = tmp_path / f".old-{b.name}-{token}"  # a kill between the two renames of B's swap
+    os.rename(tmp_path / f"dataset={b.name}", backup)
+    statuses = [write_dataset(versioned(a.name, v), tmp_path).status for v in (1, 0)]
+    assert snapshot(backup) == files_b  # writing A left B's backup alone
+    assert statuses == ["replaced", "replaced"]
+    assert b.name in list_datasets(tmp_path)
+    assert not problems(tmp_path, b)  # reading B put its backup back
+    assert snapshot(tmp_path / f"dataset={b.name}") == files_b and not backup.exists()
+    os.rename(tmp_path / f"dataset={b.name}", backup)
+    assert write_dataset(b, tmp_path).status == "unchanged"  # so does writing B
+    assert snapshot(tmp_path / f"dataset={b.name}") == files_b and not backup.exists()
+
+
+def test_parallel_writes_of_one_dataset_lose_nothing(tmp_path: Path) -> None:
+    # Two ingests of one name at once: each write's clean-up removed the other's new folder.
+    versions = {v: versioned("rig", v) for v in range(2)}
+    barrier = threading.Barrier(2)
+
+    def writer(version: int) -> list[str]:
+        barrier.wait()
+        broken = []
+        for _ in range(50):
+            try:
+                write_dataset(versions[version], tmp_path)
+            except OSError as error:
+                broken.append(repr(error))
+                continue
+            try:
+                back = read_dataset(tmp_path, "rig")
+            except DataError as error:
+                broken.append(f"version {version}: {error}")
+                continue
+            if not any(same(back, d) for d in versions.values()):
+                broken.append(f"version {version}: read back equals neither version")
+        return broken
+
+    with ThreadPoolExecutor(2) as pool:
+        broken = [p for result in pool.map(writer, versions) for p in result]
+    assert not broken, f"{len(broken)} of 100 writes broken, first: {broken[:3]}"
+
+
+def test_a_write_whose_files_vanish_during_the_swap_is_not_reported(
+    tmp_path: Path, small_dataset: Dataset, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real_rename = os.rename
+
+    def rename_then_lose_a_file(src: str, dst: str) -> None:
+        real_rename(src, dst)
+        if Path(dst).name == "dataset=small":  # someone else deletes a file right after the swap
+            (Path(dst) / "split=test" / PART_FILE).unlink()
+
+    monkeypatch.setattr(os, "rename", rename_then_lose_a_file)
+    with pytest.raises(OSError, match=r"split=test/part-0.parquet'\] are missing or differ"):
+        write_dataset(small_dataset, tmp_path)
+
+
+def test_replacing_a_dataset_says_so_with_both_digests(
+    tmp_path: Path, small_dataset: Dataset
+) -> None:
+    first = write_dataset(small_dataset, tmp_path)
+    assert first.status == "written" and first.previous_sha256 == ""
+    changed = Dataset("small", small_dataset.experiments[:1], small_dataset.protocol)
+    second = write_dataset(changed, tmp_path)
+    assert second.status == "replaced"
+    assert second.previous_sha256 == first.sha256 != second.sha256
+    assert second.sha256 == stored_sha256(tmp_path, "small")
+    assert write_dataset(changed, tmp_path).status == "unchanged"
