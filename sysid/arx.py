@@ -77,7 +77,10 @@ class ARX:
         a, b = self.weights[:-1], self.weights[-1]
 
         def step(mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-            return mean @ a + b, a.T @ cov @ a, cov @ a
+            # exactly symmetric: free_simulation mirrors the window covariance's blocks, and
+            # a round-off asymmetry in A^T Sigma A (Dy > 1) grows ~1.6x a step on jackal
+            out = a.T @ cov @ a
+            return mean @ a + b, 0.5 * (out + out.mT), cov @ a
 
         return free_simulation(
             step,
