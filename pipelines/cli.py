@@ -11,6 +11,7 @@ from rich.markup import escape
 
 from pipelines.config import CATALOG, DEFAULT_STORE, RAW_DATA, apply_prefect_defaults
 from sysid.data import DataError, list_datasets, load_catalog
+from sysid.data.raw import header
 from sysid.data.store import read_description
 
 app = typer.Typer(
@@ -64,6 +65,13 @@ def _csv_entry(
         )
     channels = {f"u.{c}": {"column": c, "unit": unit_of.get(c, "a.u.")} for c in inputs}
     channels |= {f"y.{c}": {"column": c, "unit": unit_of.get(c, "a.u.")} for c in outputs}
+    if time is None:  # a column named t or time that is no channel is the time, checked
+        found = [c for c in ("t", "time") if c in header(path) and c not in inputs + outputs]
+        if len(found) > 1:
+            raise typer.BadParameter(
+                f"{path} has columns 't' and 'time': name the time column", param_hint="--time"
+            )
+        time = found[0] if found else None
     entry: dict[str, Any] = {
         "file": str(path),
         "channels": channels,
@@ -118,7 +126,11 @@ def ingest_command(
     dt: Annotated[float | None, typer.Option(help="--csv sampling period in seconds.")] = None,
     units: Annotated[str | None, typer.Option(help="--csv units, e.g. 'volt=V,temp=degC'.")] = None,
     time: Annotated[
-        str | None, typer.Option(help="--csv time column (s), checked against --dt.")
+        str | None,
+        typer.Option(
+            help="--csv time column (s), checked against --dt. Default: a column named 't' "
+            "or 'time' that is no channel (none for headerless .dat tables)."
+        ),
     ] = None,
     test_fraction: Annotated[float, typer.Option(help="--csv: last fraction as test data.")] = 0.0,
     history: Annotated[int, typer.Option(help="--csv NARX history L_u = L_y.")] = 2,

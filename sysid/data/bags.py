@@ -25,7 +25,10 @@ sample to the earliest last sample over all channels. Outputs (measurements)
 are interpolated linearly between the bracketing messages; inputs (commands)
 are held from the last message at or before ``t_k`` (zero-order hold). A grid
 point that falls inside a gap longer than ``max_gap`` of any channel is
-dropped, and the runs of remaining points become separate experiments.
+dropped, and the runs of remaining points become separate experiments. A run
+(or its train or test part) of at most ``max(L_u, L_y)`` samples is dropped
+too, as no model can train on it or be scored on it; ``info`` counts the
+samples so dropped (``dropped_short_samples``).
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from sysid.data.errors import DataError
 from sysid.data.experiment import Channel, Dataset, Experiment, Protocol, Provenance, Split
+from sysid.data.values import history, number
 
 _SEGMENT = re.compile(r"^(?P<name>[A-Za-z_]\w*)(?:\[(?P<selector>[^\]]+)\])?$")
 _MAPPING_KEYS = {
@@ -56,7 +60,6 @@ _MAPPING_KEYS = {
     "description",
 }
 _CHANNEL_KEYS = {"topic", "field", "unit", "stamp"}
-MIN_SAMPLES = 2
 
 
 @dataclass(frozen=True)
@@ -84,10 +87,12 @@ class BagMapping:
     description: str = ""
 
 
-def _positive(value: Any, what: str, source: Path) -> float:
-    if not isinstance(value, int | float) or isinstance(value, bool) or not value > 0:
-        raise DataError(source, f"'{what}' must be a positive number of seconds, got {value!r}")
-    return float(value)
+def _seconds(raw: dict[str, Any], key: str, source: Path) -> float | None:
+    if raw.get(key) is None:
+        return None
+    return number(
+        raw[key], f"'{key}'", str(source), "a positive number of seconds", lambda v: v > 0
+    )
 
 
 def load_mapping(path: str | Path) -> BagMapping:
@@ -134,20 +139,22 @@ def load_mapping(path: str | Path) -> BagMapping:
     clock = raw.get("clock", "log")
     if clock not in ("log", "header"):
         raise DataError(path, f"'clock' must be 'log' or 'header', got {clock!r}")
-    fraction = raw.get("test_fraction", 0.0)
-    if not isinstance(fraction, int | float) or not 0 <= fraction < 1:
-        raise DataError(path, f"'test_fraction' must be in [0, 1), got {fraction!r}")
-    history = raw.get("history", {})
-    if not isinstance(history, dict) or set(history) - {"u", "y"}:
-        raise DataError(path, "'history' must be a table {u: L_u, y: L_y}")
+    fraction = number(
+        raw.get("test_fraction", 0.0),
+        "'test_fraction'",
+        str(path),
+        "a number in [0, 1)",
+        lambda v: 0 <= v < 1,
+    )
+    protocol = history(raw.get("history", {}), 2, 2, "", str(path))
     return BagMapping(
         channels=tuple(sources),
-        period=None if raw.get("period") is None else _positive(raw["period"], "period", path),
-        max_gap=None if raw.get("max_gap") is None else _positive(raw["max_gap"], "max_gap", path),
+        period=_seconds(raw, "period", path),
+        max_gap=_seconds(raw, "max_gap", path),
         clock=clock,
-        test_fraction=float(fraction),
-        history_u=int(history.get("u", 2)),
-        history_y=int(history.get("y", 2)),
+        test_fraction=fraction,
+        history_u=protocol.history_u,
+        history_y=protocol.history_y,
         description=str(raw.get("description", "")),
     )
 
@@ -389,9 +396,14 @@ def read_bag(
     hold = [s.channel.role == "input" for s in mapping.channels]
     grid_ns, columns, valid = resample(times_ns, values, hold, period, max_gap)
     grid = grid_ns / 1e9
-    runs = [(a, b) for a, b in _runs(valid) if b - a >= MIN_SAMPLES]
+    protocol = Protocol(history_u=mapping.history_u, history_y=mapping.history_y)
+    # A stretch of at most max(L_u, L_y) samples can be neither trained on nor scored.
+    need = protocol.lag + 1
+    runs = [(a, b) for a, b in _runs(valid) if b - a >= need]
+    short = int(valid.sum()) - sum(b - a for a, b in runs)
+    where = f"{need}+ samples (NARX history L_u={protocol.history_u}, L_y={protocol.history_y})"
     if not runs:
-        raise DataError(bag, f"no stretch of {MIN_SAMPLES}+ samples where all channels have data")
+        raise DataError(bag, f"no stretch of {where} where all channels have data")
     inputs = tuple(s.channel for s in mapping.channels if s.channel.role == "input")
     outputs = tuple(s.channel for s in mapping.channels if s.channel.role == "output")
     order = [s.channel for s in mapping.channels]
@@ -406,7 +418,8 @@ def read_bag(
             ("test", b - n_test, b, "-test"),
         )
         for split, lo, hi, suffix in parts:
-            if hi - lo < MIN_SAMPLES:
+            if hi - lo < need:
+                short += hi - lo
                 continue
             experiments.append(
                 Experiment(
@@ -428,10 +441,14 @@ def read_bag(
         "mapping": mapping_path.name,
         "dropped_grid_points": str(int((~valid).sum())),
     }
+    if short:
+        info["dropped_short_samples"] = str(short)
+    if not any(e.split == "train" for e in experiments):
+        raise DataError(bag, f"no training stretch of {where} where all channels have data")
     return Dataset(
         name=name,
         experiments=tuple(experiments),
-        protocol=Protocol(history_u=mapping.history_u, history_y=mapping.history_y),
+        protocol=protocol,
         description=mapping.description or f"ROS bag {bag.name}",
         info=info,
     )

@@ -21,6 +21,7 @@ whose bytes differ is refused.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -39,27 +40,154 @@ from sysid.data.experiment import (
 )
 from sysid.data.raw import ColumnRef, read_columns, sha256_file
 from sysid.data.synthetic import SYSTEMS, generate
+from sysid.data.values import history, number, whole
 
+_KINDS = ("file", "bag", "synthetic")
 _KEYS = {
-    "description",
-    "file",
-    "bag",
-    "mapping",
-    "synthetic",
-    "channels",
-    "dt",
-    "split",
-    "history",
-    "time",
-    "period_known",
+    "file": {"file", "channels", "dt", "split", "history", "time", "period_known", "description"},
+    "bag": {"bag", "mapping", "description"},  # the rest is in the mapping file
+    "synthetic": {"synthetic", "history", "description"},
 }
+_SPLIT_FORMS = (
+    "{train: N, test: M}, {experiment_rows: R, train: N, test: M}, {test_fraction: F} or by_column"
+)
+
+
+@dataclass(frozen=True)
+class _Blame:
+    """Where errors about an entry's keys point: the catalog file and the entry, or the
+    entry alone (an entry that comes from no file)."""
+
+    source: str
+    prefix: str
+
+    @classmethod
+    def of(cls, name: str, catalog: str | Path | None) -> _Blame:
+        if catalog is None:
+            return cls(f"catalog entry '{name}'", "")
+        return cls(str(catalog), f"entry '{name}': ")
+
+    def key(self, key: str) -> str:
+        return f"{self.prefix}'{key}'"
+
+    def error(self, problem: str) -> DataError:
+        return DataError(self.source, f"{self.prefix}{problem}")
+
+
+@dataclass(frozen=True)
+class _Split:
+    """A checked ``split`` (module docstring)."""
+
+    by_column: bool = False
+    train: int = 0
+    test: int = 0
+    experiment_rows: float | None = None
+    test_fraction: float | None = None
+
+
+def _kind(entry: dict[str, Any], blame: _Blame) -> str:
+    kinds = [k for k in _KINDS if k in entry]
+    if len(kinds) != 1:
+        raise blame.error("needs exactly one of file, bag, synthetic")
+    if unknown := set(entry) - _KEYS[kinds[0]]:
+        raise blame.error(
+            f"unknown keys {sorted(unknown)} for a {kinds[0]} entry "
+            f"(known: {sorted(_KEYS[kinds[0]])})"
+        )
+    return kinds[0]
+
+
+def _dt(entry: dict[str, Any], blame: _Blame) -> float:
+    if "dt" not in entry:
+        raise blame.error("needs the sampling period 'dt' in seconds")
+    return number(
+        entry["dt"], blame.key("dt"), blame.source, "a positive number of seconds", lambda v: v > 0
+    )
+
+
+def _split(entry: dict[str, Any], blame: _Blame) -> _Split:
+    spec = entry.get("split")
+    if spec == "by_column":
+        return _Split(by_column=True)
+    forms = ({"train", "test"}, {"train"}, {"experiment_rows", "train", "test"}, {"test_fraction"})
+    if not isinstance(spec, dict) or set(spec) not in forms:
+        raise blame.error(f"'split' must be {_SPLIT_FORMS}, got {spec!r}")
+    if "test_fraction" in spec:
+        fraction = number(
+            spec["test_fraction"],
+            blame.key("split.test_fraction"),
+            blame.source,
+            "a number in [0, 1)",
+            lambda v: 0 <= v < 1,
+        )
+        return _Split(test_fraction=fraction)
+    unit = "experiments" if "experiment_rows" in spec else "samples"
+    counts = {
+        k: whole(spec.get(k, 0), blame.key(f"split.{k}"), blame.source, what=f"number of {unit}")
+        for k in ("train", "test")
+    }
+    rows = None
+    if "experiment_rows" in spec:
+        rows = number(
+            spec["experiment_rows"],
+            blame.key("split.experiment_rows"),
+            blame.source,
+            "a number of rows >= 1",
+            lambda v: v >= 1,
+        )
+    return _Split(train=counts["train"], test=counts["test"], experiment_rows=rows)
+
+
+def _period_known(entry: dict[str, Any], blame: _Blame) -> bool:
+    known = entry.get("period_known", True)
+    if not isinstance(known, bool):
+        raise blame.error(f"'period_known' must be true or false, got {known!r}")
+    return known
+
+
+def _time(entry: dict[str, Any], blame: _Blame) -> ColumnRef | None:
+    ref = entry.get("time")
+    if ref is not None and (isinstance(ref, bool) or not isinstance(ref, str | int)):
+        raise blame.error(f"'time' must be a column name or index, got {ref!r}")
+    return ref
+
+
+def _synthetic(entry: dict[str, Any], blame: _Blame) -> tuple[int, int]:
+    spec = entry["synthetic"]
+    if not isinstance(spec, dict) or set(spec) != {"system", "seed"}:
+        raise blame.error(f"'synthetic' must be {{system: 1..5, seed: INT}}, got {spec!r}")
+    system = whole(spec["system"], blame.key("synthetic.system"), blame.source, 1)
+    if system not in SYSTEMS:
+        raise blame.error(f"synthetic system {system} not in {sorted(SYSTEMS)}")
+    return system, whole(spec["seed"], blame.key("synthetic.seed"), blame.source, 0)
+
+
+def _protocol(entry: dict[str, Any], default_u: int, default_y: int, blame: _Blame) -> Protocol:
+    return history(entry.get("history", {}), default_u, default_y, blame.prefix, blame.source)
+
+
+def _check_entry(entry: Any, blame: _Blame) -> None:
+    """Refuse an entry whose keys or values are malformed (what can be told without data)."""
+    if not isinstance(entry, dict):
+        raise blame.error("must be a table")
+    kind = _kind(entry, blame)
+    if kind == "synthetic":
+        _synthetic(entry, blame)
+    if kind == "file":
+        _dt(entry, blame)
+        _split(entry, blame)
+        _period_known(entry, blame)
+        _time(entry, blame)
+    if kind != "bag":
+        _protocol(entry, 0, 1, blame)
 
 
 def load_catalog(path: str | Path) -> dict[str, dict[str, Any]]:
     """Read the catalog file: dataset name -> entry.
 
     Raises:
-        DataError: missing file, invalid YAML or malformed entries.
+        DataError: missing file, invalid YAML or malformed entries (naming the file, the
+            entry and the key).
     """
     path = Path(path)
     if not path.is_file():
@@ -72,12 +200,7 @@ def load_catalog(path: str | Path) -> dict[str, dict[str, Any]]:
     if not isinstance(entries, dict):
         raise DataError(path, "the catalog needs a top-level 'datasets' table")
     for name, entry in entries.items():
-        if not isinstance(entry, dict):
-            raise DataError(path, f"entry '{name}' must be a table")
-        if unknown := set(entry) - _KEYS:
-            raise DataError(path, f"entry '{name}': unknown keys {sorted(unknown)}")
-        if sum(k in entry for k in ("file", "bag", "synthetic")) != 1:
-            raise DataError(path, f"entry '{name}' needs exactly one of file, bag, synthetic")
+        _check_entry(entry, _Blame.of(str(name), path))
     return {str(k): v for k, v in entries.items()}
 
 
@@ -108,16 +231,6 @@ def _resolve(
     return path, relative, actual
 
 
-def _protocol(entry: dict[str, Any], default_u: int, default_y: int, source: str) -> Protocol:
-    history = entry.get("history", {})
-    try:
-        return Protocol(
-            history_u=int(history.get("u", default_u)), history_y=int(history.get("y", default_y))
-        )
-    except (ValueError, AttributeError) as error:
-        raise DataError(source, f"bad history {history!r}: {error}") from error
-
-
 def _channels(entry: dict[str, Any], source: str) -> list[tuple[Channel, dict[str, Any]]]:
     specs = entry.get("channels")
     if not isinstance(specs, dict) or not specs:
@@ -131,35 +244,51 @@ def _channels(entry: dict[str, Any], source: str) -> list[tuple[Channel, dict[st
         )
     if not any(c.role == "output" for c, _ in channels):
         raise DataError(source, "no output channel: name at least one channel 'y.<name>'")
+    for key in ("column", "test_column"):
+        used: dict[str, dict[ColumnRef, str]] = {"input": {}, "output": {}}
+        for channel, spec in channels:
+            ref = spec.get(key)
+            if ref is not None and (isinstance(ref, bool) or not isinstance(ref, str | int)):
+                raise DataError(
+                    source, f"channel '{channel.column}': '{key}' must be a name or index"
+                )
+            if ref is not None:
+                used[channel.role].setdefault(ref, channel.column)
+        if both := sorted(used["input"].keys() & used["output"].keys(), key=str):
+            raise DataError(
+                source,
+                f"column {both[0]!r} is both input '{used['input'][both[0]]}' and output "
+                f"'{used['output'][both[0]]}': an output cannot be its own input",
+            )
     # Inputs before outputs: the column order of an experiment's matrix.
     return sorted(channels, key=lambda item: item[0].role != "input")
 
 
-def _segments(split: Any, rows: int, source: str) -> list[tuple[str, Split, int, int, bool]]:
+def _segments(split: _Split, rows: int, source: str) -> list[tuple[str, Split, int, int, bool]]:
     """(name, split, first row, end row, time restarts) for each experiment of one recording."""
-    if not isinstance(split, dict):
-        raise DataError(source, f"unknown split {split!r}")
-    if "experiment_rows" in split:
-        length = float(split["experiment_rows"])
+    if split.experiment_rows is not None:
+        length = split.experiment_rows
         starts = [math.ceil(length * k - 1e-9) for k in range(int(rows / length) + 2)]
         edges = [s for s in starts if s < rows] + [rows]
         count = len(edges) - 1
-        n_train, n_test = int(split["train"]), int(split["test"])
-        if n_train + n_test != count:
+        if split.train + split.test != count:
             raise DataError(
-                source, f"split {n_train}+{n_test} experiments, but the file holds {count}"
+                source, f"split {split.train}+{split.test} experiments, but the file holds {count}"
             )
         return [
-            (f"exp{k + 1:02d}", "train" if k < n_train else "test", edges[k], edges[k + 1], True)
+            (
+                f"exp{k + 1:02d}",
+                "train" if k < split.train else "test",
+                edges[k],
+                edges[k + 1],
+                True,
+            )
             for k in range(count)
         ]
-    if "test_fraction" in split:
-        fraction = float(split["test_fraction"])
-        if not 0 <= fraction < 1:
-            raise DataError(source, f"test_fraction must be in [0, 1), got {fraction}")
-        n_test = round(fraction * rows)
-        split = {"train": rows - n_test, "test": n_test}
-    n_train, n_test = int(split.get("train", 0)), int(split.get("test", 0))
+    n_train, n_test = split.train, split.test
+    if split.test_fraction is not None:
+        n_test = round(split.test_fraction * rows)
+        n_train = rows - n_test
     if n_train + n_test != rows or n_train < 1:
         raise DataError(
             source, f"split {n_train} train + {n_test} test samples, but the file has {rows}"
@@ -171,24 +300,22 @@ def _segments(split: Any, rows: int, source: str) -> list[tuple[str, Split, int,
 
 
 def _file_dataset(
-    name: str, entry: dict[str, Any], raw_root: Path, expected: dict[str, str]
+    name: str, entry: dict[str, Any], raw_root: Path, expected: dict[str, str], blame: _Blame
 ) -> Dataset:
+    dt, split = _dt(entry, blame), _split(entry, blame)
+    protocol, time_ref = _protocol(entry, 2, 2, blame), _time(entry, blame)
+    period_known = _period_known(entry, blame)
     path, source, checked = _resolve(raw_root, str(entry["file"]), expected)
     channels = _channels(entry, str(path))
-    if "dt" not in entry:
-        raise DataError(path, f"entry '{name}' needs the sampling period 'dt' in seconds")
-    dt = float(entry["dt"])
     inputs = tuple(c for c, _ in channels if c.role == "input")
     outputs = tuple(c for c, _ in channels if c.role == "output")
-    by_column = entry.get("split") == "by_column"
     recordings: list[tuple[Split | None, list[ColumnRef]]] = [
-        (None if not by_column else "train", [spec["column"] for _, spec in channels])
+        (None if not split.by_column else "train", [spec["column"] for _, spec in channels])
     ]
-    if by_column:
+    if split.by_column:
         if any("test_column" not in spec for _, spec in channels):
             raise DataError(path, "split 'by_column' needs a 'test_column' for every channel")
         recordings.append(("test", [spec["test_column"] for _, spec in channels]))
-    time_ref = entry.get("time")
     sha256 = checked or (sha256_file(path) if path.is_file() else "")
     experiments = []
     for split_name, refs in recordings:
@@ -198,9 +325,9 @@ def _file_dataset(
         segments = (
             [(split_name, split_name, 0, rows, True)]
             if split_name is not None
-            else _segments(entry.get("split"), rows, str(path))
+            else _segments(split, rows, str(path))
         )
-        for exp_name, split, lo, hi, restart in segments:
+        for exp_name, exp_split, lo, hi, restart in segments:
             if time_ref is not None:
                 t = columns[time_ref][lo:hi]
             else:
@@ -215,30 +342,23 @@ def _file_dataset(
                     inputs=inputs,
                     outputs=outputs,
                     dt=dt,
-                    split=split,
+                    split=exp_split,
                     provenance=Provenance(source, sha256),
                 )
             )
-    info = {"period_known": str(bool(entry.get("period_known", True))).lower()}
     return Dataset(
         name=name,
         experiments=tuple(experiments),
-        protocol=_protocol(entry, 2, 2, str(path)),
+        protocol=protocol,
         description=str(entry.get("description", "")),
-        info=info,
+        info={"period_known": str(period_known).lower()},
     )
 
 
-def _synthetic_dataset(name: str, entry: dict[str, Any]) -> Dataset:
-    spec = entry["synthetic"]
-    if not isinstance(spec, dict) or "system" not in spec or "seed" not in spec:
-        raise DataError(f"catalog entry '{name}'", "synthetic needs {system: 1..5, seed: INT}")
-    number, seed = int(spec["system"]), int(spec["seed"])
-    if number not in SYSTEMS:
-        raise DataError(
-            f"catalog entry '{name}'", f"synthetic system {number} not in {sorted(SYSTEMS)}"
-        )
+def _synthetic_dataset(name: str, entry: dict[str, Any], blame: _Blame) -> Dataset:
+    number, seed = _synthetic(entry, blame)
     system = SYSTEMS[number]
+    protocol = _protocol(entry, system.history_u, system.history_y, blame)
     data = generate(number, seed)
     inputs, outputs = (Channel("u", "input", "a.u."),), (Channel("y", "output", "a.u."),)
     provenance = Provenance(f"generated: Table 3 system {number}, seed {seed}", data.spec_sha256)
@@ -263,7 +383,7 @@ def _synthetic_dataset(name: str, entry: dict[str, Any]) -> Dataset:
     return Dataset(
         name=name,
         experiments=experiments,
-        protocol=_protocol(entry, system.history_u, system.history_y, name),
+        protocol=protocol,
         description=str(entry.get("description", f"Table 3 system {number}, seed {seed}")),
         info={"period_known": "false", "seed": str(seed), "equation": system.equation},
     )
@@ -278,16 +398,22 @@ def build_dataset(name: str, entry: dict[str, Any], raw_root: str | Path) -> Dat
         raw_root: folder that relative file paths resolve against.
 
     Raises:
-        DataError: naming the file (or entry) and the problem.
+        DataError: naming the file (or entry and key) and the problem; also for an
+            experiment too short for the history (:meth:`Dataset.require_history`).
     """
     raw_root = Path(raw_root)
+    blame = _Blame.of(name, None)
+    _check_entry(entry, blame)
     expected = load_provenance(raw_root)
     if "synthetic" in entry:
-        return _synthetic_dataset(name, entry)
-    if "bag" in entry:
+        dataset = _synthetic_dataset(name, entry, blame)
+    elif "bag" in entry:
         if "mapping" not in entry:
-            raise DataError(f"catalog entry '{name}'", "a bag entry needs a 'mapping' file")
+            raise blame.error("a bag entry needs a 'mapping' file")
         bag, source, _ = _resolve(raw_root, str(entry["bag"]), expected)
         mapping, _, _ = _resolve(raw_root, str(entry["mapping"]), expected)
-        return read_bag(bag, mapping, name, source=source)
-    return _file_dataset(name, entry, raw_root, expected)
+        dataset = read_bag(bag, mapping, name, source=source)
+    else:
+        dataset = _file_dataset(name, entry, raw_root, expected, blame)
+    dataset.require_history()
+    return dataset

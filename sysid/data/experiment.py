@@ -172,6 +172,11 @@ class Protocol:
     history_y: int
     """NARX output history ``L_y`` (number of past outputs in the regressor)."""
 
+    @property
+    def lag(self) -> int:
+        """``max(L_u, L_y)``: samples of history before the first prediction."""
+        return max(self.history_u, self.history_y)
+
     def __post_init__(self) -> None:
         if self.history_u < 0 or self.history_y < 1:
             raise ValueError(
@@ -243,6 +248,27 @@ class Dataset:
                 )
         if not self.split("train"):
             raise DataError(source, "no training experiment (normalization needs one)")
+
+    def require_history(self) -> None:
+        """Refuse an experiment too short for the NARX history (checked at ingest).
+
+        Training needs ``max(L_u, L_y) + 1`` samples for one regressor; a test experiment
+        that short is all initial condition and cannot be scored.
+
+        Raises:
+            DataError: naming the source, the dataset, the experiment, its samples and the
+                history.
+        """
+        protocol = self.protocol
+        for e in self.experiments:
+            if e.num_samples <= protocol.lag:
+                raise DataError(
+                    e.provenance.source,
+                    f"dataset '{self.name}': {e.split} experiment '{e.name}' has "
+                    f"{e.num_samples} sample(s), too few for the NARX history "
+                    f"L_u={protocol.history_u}, L_y={protocol.history_y} "
+                    f"(needs at least {protocol.lag + 1})",
+                )
 
     def split(self, split: Split) -> list[Experiment]:
         """The experiments of one split, in order."""

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.parquet as pq
 import scipy.io
 
 from sysid.data.errors import DataError
@@ -94,6 +95,24 @@ def _load(path: Path) -> tuple[str, Any]:
         raise DataError(path, f"cannot read {suffix} file: {error}") from error
     except Exception as error:  # scipy raises bare exceptions on corrupt MAT headers
         raise DataError(path, f"corrupt {suffix} file: {error}") from error
+
+
+def header(path: str | Path) -> list[str]:
+    """Column names of a CSV or Parquet table.
+
+    Returns:
+        The names; empty for a whitespace table or MAT file (no header) and for a file that
+        cannot be read (:func:`read_columns` says why).
+    """
+    path = Path(path)
+    try:
+        if path.suffix.lower() == ".csv":
+            return [str(c) for c in pd.read_csv(path, nrows=0, skipinitialspace=True).columns]
+        if path.suffix.lower() == ".parquet":
+            return list(pq.read_schema(path).names)
+    except (OSError, ValueError, pa.ArrowException):
+        pass
+    return []
 
 
 def read_columns(path: str | Path, refs: list[ColumnRef]) -> dict[ColumnRef, np.ndarray]:

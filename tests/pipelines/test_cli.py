@@ -76,7 +76,7 @@ def test_csv_ingest_with_units_and_time(tmp_path: Path, store: Path) -> None:
         "--time",
         "time",
         "--test-fraction",
-        "0.2",
+        "0.3",  # 3 test samples: at least max(L_u, L_y) + 1 = 3, or the ingest refuses them
         "--name",
         "rig",
         "--store",
@@ -86,7 +86,7 @@ def test_csv_ingest_with_units_and_time(tmp_path: Path, store: Path) -> None:
     assert result.exit_code == 0, result.output
     frame = pd.read_parquet(store / "dataset=rig")
     assert list(frame.columns) == ["experiment", "t", "u.volt", "y.temp", "split"]
-    assert (frame["split"] == "test").sum() == 2
+    assert (frame["split"] == "test").sum() == 3
     again = runner.invoke(app, args)
     assert again.exit_code == 0 and "unchanged" in again.output
 

@@ -296,6 +296,28 @@ def test_gap_longer_than_max_gap_splits_experiments(tmp_path: Path, kind: str) -
     )
 
 
+def test_stretches_too_short_for_the_history_are_dropped(tmp_path: Path) -> None:
+    # Two runs of 30 samples around the gap, each 21 train + 9 test: a 9-sample test part
+    # cannot be scored with L = 10, so it goes, and info counts what went.
+    bag = write_bag(tmp_path / "b.bag", "ros1", signals(gap=True))
+
+    def mapping(lag: int) -> Path:
+        history = {"u": lag, "y": lag}
+        return write_mapping(tmp_path / "m.yaml", max_gap=0.2, test_fraction=0.3, history=history)
+
+    dataset = read_bag(bag, mapping(2), "w")
+    assert [e.num_samples for e in dataset.experiments] == [21, 9, 21, 9]
+    assert "dropped_short_samples" not in dataset.info
+    dataset = read_bag(bag, mapping(10), "w")
+    assert [(e.name, e.num_samples) for e in dataset.experiments] == [("seg0", 21), ("seg1", 21)]
+    assert dataset.info["dropped_short_samples"] == "18"
+    message = r"b\.bag: no training stretch of 26\+ samples \(NARX history L_u=25, L_y=25\)"
+    with pytest.raises(DataError, match=message):
+        read_bag(bag, mapping(25), "w")
+    with pytest.raises(DataError, match=r"b\.bag: no stretch of 31\+ samples"):
+        read_bag(bag, mapping(30), "w")
+
+
 def test_default_period_is_the_slowest_median_interval(tmp_path: Path) -> None:
     bag = write_bag(tmp_path / "b.bag", "ros1", signals())
     mapping = write_mapping(tmp_path / "m.yaml", test_fraction=0.25)
@@ -365,6 +387,11 @@ def test_unknown_topic_or_field_names_the_bag(
         ({"period": -1}, "'period' must be a positive number"),
         ({"clock": "wall"}, "'clock' must be 'log' or 'header'"),
         ({"rate": 3}, "unknown keys \\['rate'\\]"),
+        ({"history": {"u": "two"}}, "'history.u' must be a whole number >= 0, got 'two'"),
+        ({"history": {"y": 0}}, "'history.y' must be a whole number >= 1, got 0"),
+        ({"history": {"u": 2.5}}, "'history.u' must be a whole number >= 0, got 2.5"),
+        ({"test_fraction": "0.3"}, "'test_fraction' must be a number in \\[0, 1\\), got '0.3'"),
+        ({"max_gap": "1s"}, "'max_gap' must be a positive number of seconds, got '1s'"),
     ],
 )
 def test_bad_mapping_names_the_mapping_file(

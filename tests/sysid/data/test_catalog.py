@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from sysid.data import DataError, build_dataset, load_catalog
 from tests.conftest import CATALOG, RAW
@@ -112,7 +113,8 @@ def entry(file: Path, **changes: object) -> dict[str, object]:
     base: dict[str, object] = {
         "file": str(file),
         "dt": 0.5,
-        "split": {"train": 3, "test": 1},
+        "split": {"train": 2, "test": 2},
+        "history": {"u": 1, "y": 1},  # every experiment needs max(L_u, L_y) + 1 = 2 samples
         "channels": {"u.a": {"column": "a", "unit": "V"}, "y.b": {"column": "b", "unit": "m"}},
     }
     return base | changes
@@ -147,8 +149,8 @@ GOOD = "t,a,b\n0,1,2\n0.5,2,3\n1.0,3,4\n1.5,4,5\n"
             "NaN/Inf value.* in u; first in channel 'u.a'",
         ),
         ("t,a,b\n0,1,2\n0.5,x,3\n1.0,3,4\n1.5,4,5\n", {}, "column 'a' is not numeric"),
-        ("t,a,b\n0,1,2\n1.0,2,3\n0.5,3,4\n1.5,4,5\n", {"time": "t"}, "non-monotonic timestamps"),
-        ("t,a,b\n0,1,2\n0.5,2,3\n0.5,3,4\n1.5,4,5\n", {"time": "t"}, "duplicate timestamps"),
+        ("t,a,b\n0.5,1,2\n0,2,3\n1.0,3,4\n1.5,4,5\n", {"time": "t"}, "non-monotonic timestamps"),
+        ("t,a,b\n0,1,2\n0,2,3\n1.0,3,4\n1.5,4,5\n", {"time": "t"}, "duplicate timestamps"),
         (
             "t,a,b\n0,1,2\n500,2,3\n1000,3,4\n1500,4,5\n",
             {"time": "t"},
@@ -173,8 +175,8 @@ def test_bad_csv_is_refused_naming_the_file(
 
 def test_csv_with_time_column_builds(tmp_path: Path) -> None:
     dataset = build_dataset("x", entry(write_csv(tmp_path, GOOD), time="t"), tmp_path)
-    np.testing.assert_array_equal(dataset.experiments[1].t, [1.5])
-    np.testing.assert_array_equal(dataset.experiments[0].y[:, 0], [2, 3, 4])
+    np.testing.assert_array_equal(dataset.experiments[1].t, [1.0, 1.5])
+    np.testing.assert_array_equal(dataset.experiments[0].y[:, 0], [2, 3])
 
 
 @pytest.mark.parametrize(
@@ -225,3 +227,89 @@ def test_malformed_catalog_is_refused(tmp_path: Path) -> None:
     path.write_text("datasets: [1, 2")
     with pytest.raises(DataError, match="invalid YAML"):
         load_catalog(path)
+
+
+RIG = {
+    "file": "rig.csv",
+    "dt": 0.5,
+    "split": {"train": 2, "test": 2},
+    "channels": {"u.a": {"column": "a"}, "y.b": {"column": "b"}},
+}
+SYNTHETIC = {"synthetic": {"system": 1, "seed": 1}}
+
+
+@pytest.mark.parametrize(
+    ("base", "changes", "problem"),
+    [
+        (RIG, {"dt": "0.1s"}, "'dt' must be a positive number of seconds, got '0.1s'"),
+        (RIG, {"dt": -1}, "'dt' must be a positive number of seconds, got -1"),
+        (RIG, {"split": {"train": "2", "test": 2}}, "'split.train' must be a whole number"),
+        (RIG, {"split": {"train": 2, "test": 2.5}}, "'split.test' must be a whole number"),
+        (RIG, {"split": {"test_fraction": "0.3"}}, "'split.test_fraction' must be a number"),
+        (RIG, {"split": {"test_fraction": 1.5}}, "'split.test_fraction' must be a number in"),
+        (
+            RIG,
+            {"split": {"experiment_rows": "67", "train": 1, "test": 1}},
+            "'split.experiment_rows' must be a number of rows >= 1, got '67'",
+        ),
+        (RIG, {"split": {"train": 2, "tset": 2}}, "'split' must be {train: N, test: M}"),
+        (RIG, {"history": {"u": "two"}}, "'history.u' must be a whole number >= 0, got 'two'"),
+        (RIG, {"history": {"y": 0}}, "'history.y' must be a whole number >= 1, got 0"),
+        (RIG, {"history": [2, 2]}, "'history' must be a table {u: L_u, y: L_y}"),
+        (RIG, {"period_known": "false"}, "'period_known' must be true or false, got 'false'"),
+        (SYNTHETIC, {"synthetic": {"system": "one", "seed": 1}}, "'synthetic.system' must be"),
+        (SYNTHETIC, {"synthetic": {"system": 9, "seed": 1}}, "synthetic system 9 not in"),
+        (SYNTHETIC, {"synthetic": {"system": 1, "seed": "x"}}, "'synthetic.seed' must be a whole"),
+        (SYNTHETIC, {"history": {"u": 1.5}}, "'history.u' must be a whole number >= 0, got 1.5"),
+        (
+            {"bag": "b.bag", "mapping": "m.yaml"},
+            {"history": {"u": 1}},
+            "unknown keys ['history'] for a bag entry",
+        ),
+    ],
+)
+def test_bad_entry_values_name_the_file_the_entry_and_the_key(
+    tmp_path: Path, base: dict[str, object], changes: dict[str, object], problem: str
+) -> None:
+    path = tmp_path / "catalog.yaml"
+    path.write_text(yaml.safe_dump({"datasets": {"rig": base | changes}}))
+    with pytest.raises(DataError) as info:
+        load_catalog(path)
+    assert str(info.value).startswith(f"{path}: entry 'rig': {problem}")
+    with pytest.raises(DataError) as built:  # an entry from no file names the entry alone
+        build_dataset("rig", base | changes, tmp_path)
+    assert str(built.value).startswith(f"catalog entry 'rig': {problem}")
+
+
+def test_one_column_as_input_and_output_is_refused(tmp_path: Path) -> None:
+    path = write_csv(tmp_path, GOOD)
+    channels = {"u.a": {"column": "a"}, "y.a": {"column": "a"}, "y.b": {"column": "b"}}
+    with pytest.raises(
+        DataError, match=r"column 'a' is both input 'u\.a' and output 'y\.a'"
+    ) as info:
+        build_dataset("x", entry(path, channels=channels), tmp_path)
+    assert "data.csv" in str(info.value)
+    by_column = {
+        "u.a": {"column": "a", "test_column": "b"},
+        "y.b": {"column": "b", "test_column": "b"},
+    }
+    with pytest.raises(DataError, match=r"column 'b' is both input 'u\.a' and output 'y\.b'"):
+        build_dataset("x", entry(path, channels=by_column, split="by_column"), tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("changes", "problem"),
+    [
+        ({"history": {"u": 3, "y": 3}}, "train experiment 'train' has 2 sample(s)"),
+        ({"split": {"train": 3, "test": 1}}, "test experiment 'test' has 1 sample(s)"),
+    ],
+)
+def test_experiment_shorter_than_the_history_is_refused(
+    tmp_path: Path, changes: dict[str, object], problem: str
+) -> None:
+    path = write_csv(tmp_path, GOOD)
+    with pytest.raises(DataError) as info:
+        build_dataset("x", entry(path, **changes), tmp_path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: dataset 'x': {problem}"), message
+    assert "needs at least" in message
