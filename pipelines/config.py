@@ -11,19 +11,30 @@ CATALOG = DATASETS / "catalog.yaml"
 RAW_DATA = DATASETS / "raw"
 DEFAULT_STORE = DATASETS / "parquet"
 
-# Prefect runs flows against a temporary local server it starts itself; no
-# server to start by hand. Telemetry cannot reach out from our machines.
+# Flows run against the local Prefect server that Deft starts once and reuses
+# (pipelines.prefect_server); no server to start by hand. Telemetry cannot reach out from
+# our machines.
 PREFECT_DEFAULTS = {
     "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
-    "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS": "120",
     "PREFECT_LOGGING_LEVEL": "WARNING",
-    # The temporary server logs cancelled event flushes as errors when it stops
-    # at the end of every embedded run; they are harmless and drown the output.
+    # A server logs cancelled event flushes as errors when it stops; they are harmless and
+    # drown the output.
     "PREFECT_SERVER_LOGGING_LEVEL": "CRITICAL",
 }
+PREFECT_LOGGING = Path(__file__).with_name("prefect_logging.yml")
+
+
+def debugging() -> bool:
+    """``deft --debug`` or ``DEFT_DEBUG=1``: tracebacks and Prefect's own run logs."""
+    return os.environ.get("DEFT_DEBUG", "") not in ("", "0", "false")
 
 
 def apply_prefect_defaults() -> None:
-    """Set Prefect's embedded-mode defaults unless the environment overrides them."""
+    """Set Prefect's defaults for Deft unless the environment overrides them: run logs go
+    to the Prefect API, not the terminal (unless debugging)."""
     for key, value in PREFECT_DEFAULTS.items():
         os.environ.setdefault(key, value)
+    if not debugging():
+        os.environ.setdefault("PREFECT_LOGGING_SETTINGS_PATH", str(PREFECT_LOGGING))
+    elif os.environ.get("PREFECT_LOGGING_SETTINGS_PATH") == str(PREFECT_LOGGING):
+        del os.environ["PREFECT_LOGGING_SETTINGS_PATH"]  # inherited from a Deft parent

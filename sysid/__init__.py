@@ -7,11 +7,8 @@ Shape notation, used in every docstring of this package:
 Subpackages:
     data: experiments and datasets, raw-file readers, ROS bag ingest and the
         Parquet store (``sysid.data``).
+
+Importing ``sysid`` or ``sysid.data`` loads neither torch nor Pyro, so the data layer and
+the command line's data commands start fast.
 """
 
-import pyro
-
-# Parameters of every PyroModule live in the module, not in Pyro's global param
-# store: two models of the same class (one per dataset, seed or output) would
-# otherwise silently share values through the store.
-pyro.settings.set(module_local_params=True)
