@@ -23,6 +23,9 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from rich.progress import Progress
 
 from pipelines.figures import prediction_figure, write_html
+from pipelines.liveness import mark_stale_runs, tracked_run
+from pipelines.partial import Finished, PartialRows, partial_path, read_finished
+from pipelines.preflight import require_test_data
 from pipelines.runners import Runner, task_runner
 from pipelines.runs import record_training
 from pipelines.tracking import git_commit, use_tracking_store
@@ -106,6 +109,10 @@ def _write_atomic(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
+def _key(row: dict[str, Any]) -> tuple[str, str, int]:
+    return row["dataset"], row["model"], row["seed"]
+
+
 # one job at a time unless a caller picks another runner: torch's thread count is global
 @flow(name="bench-sysid", task_runner=ThreadPoolTaskRunner(max_workers=1))
 def bench_sysid(
@@ -115,9 +122,13 @@ def bench_sysid(
     out_json: str,
     store: str,
     options: dict[str, dict[str, Any]] | None = None,
+    resume: bool = False,
 ) -> dict[str, Any]:
     """Run the grid, record it in MLflow, write ``out_json``, ``<stem>.md``/``.html`` and
     ``<stem>-figures/*.html`` (the first seed of each pair) beside it.
+
+    Each finished row goes to ``<stem>.partial.jsonl`` (:mod:`pipelines.partial`) with its
+    MLflow run and registered version, so an interrupted run keeps it.
 
     Args:
         datasets: names in the Parquet ``store``.
@@ -126,26 +137,51 @@ def bench_sysid(
         out_json: benchmark JSON path.
         store: Parquet store folder.
         options: per model name, constructor arguments that replace the benchmark's.
+        resume: skip the jobs a previous, interrupted run of the same configuration (and
+            the same dataset contents) finished; their rows come from its partial file.
+            The new parent run is tagged ``resumed_from`` with the previous one.
+
+    Raises:
+        DataError: for a dataset without test data, or a partial file of another
+            configuration to resume.
     """
     import mlflow
 
     out = Path(out_json)
+    require_test_data(store, datasets)
     loaded = [read_dataset(store, name) for name in datasets]
     digests = {d.name: stored_sha256(store, d.name) for d in loaded}
+    config = {"datasets": datasets, "models": models, "seeds": seeds, "options": options or {}}
+    identity = config | {"dataset_sha256": digests}  # what a resumed run must share
+    finished = read_finished(partial_path(out), identity) if resume else Finished(None)
+    done = {_key(r["row"]): r for r in finished.records}
     experiment_id = use_tracking_store()
+    mark_stale_runs()
     commit = git_commit()
     figure_dir = out.parent / f"{out.stem}-figures"
     grid = [(d, m, s) for d in loaded for m in models for s in seeds]
-    config = {"datasets": datasets, "models": models, "seeds": seeds, "options": options or {}}
-    rows: list[BenchmarkRow] = []
-    with mlflow.start_run(experiment_id=experiment_id, run_name=f"bench-{out.stem}") as parent:
+    resumed = {"resumed_from": finished.parent_run_id} if finished.parent_run_id else {}
+    records: list[dict[str, Any]] = []
+    with tracked_run(
+        experiment_id=experiment_id, run_name=f"bench-{out.stem}", tags=resumed
+    ) as parent:
         mlflow.log_params({k: json.dumps(v) for k, v in config.items()} | {"git_commit": commit})
-        futures = [train_job.submit(d, m, s, (options or {}).get(m)) for d, m, s in grid]
+        partial = PartialRows(partial_path(out), identity, parent.info.run_id, finished.records)
+        futures = {
+            (d.name, m, s): train_job.submit(d, m, s, (options or {}).get(m))
+            for d, m, s in grid
+            if (d.name, m, s) not in done
+        }
         with Progress(transient=True) as progress:
             bar = progress.add_task("benchmark", total=len(grid))
-            for (dataset, model, seed), future in zip(grid, futures, strict=True):
-                result = future.result()
-                record_training(
+            for dataset, model, seed in grid:
+                key = (dataset.name, model, seed)
+                if key in done:
+                    records.append(done[key])
+                    progress.update(bar, advance=1)
+                    continue
+                result = futures[key].result()
+                recorded = record_training(
                     result, digests[dataset.name], commit, experiment_id,
                     parent_run_id=parent.info.run_id,
                 )  # fmt: skip
@@ -157,10 +193,17 @@ def bench_sysid(
                     outputs = [c.column for c in dataset.outputs]
                     figure = prediction_figure(title, result.predictions, outputs)
                     write_html(figure, figure_dir / f"{dataset.name}-{model}.html")
-                rows.append(result.row)
+                record = {
+                    "row": asdict(result.row), "run_id": recorded.run_id,
+                    "registered_model": recorded.registered_model,
+                    "registered_version": recorded.version,
+                }  # fmt: skip
+                partial.append(record)
+                records.append(record)
                 progress.update(bar, advance=1, description=f"{dataset.name} / {model} / {seed}")
-        summary = summarize(rows)
-        result_json = {"rows": [asdict(r) for r in rows], "summary": summary, "config": config}
+        summary = summarize([BenchmarkRow(**r["row"]) for r in records])
+        rows = [r["row"] | {k: v for k, v in r.items() if k != "row"} for r in records]
+        result_json = {"rows": rows, "summary": summary, "config": config}
         out.parent.mkdir(parents=True, exist_ok=True)
         _write_atomic(out, json.dumps(result_json, indent=2))
         _write_atomic(out.with_suffix(".md"), markdown_table(summary))
@@ -170,6 +213,7 @@ def bench_sysid(
         mean_rmse = [s["rmse_mean"] for s in summary if s["rmse_mean"] is not None]
         if mean_rmse:
             mlflow.log_metric("mean_rmse", float(np.mean(mean_rmse)))
+        partial.remove()
     return result_json
 
 
@@ -184,8 +228,11 @@ def run_benchmark(
     workers: int = 2,
     dask_address: str | None = None,
     options: dict[str, dict[str, Any]] | None = None,
+    resume: bool = False,
 ) -> dict[str, Any]:
     """:func:`bench_sysid` on the chosen task runner."""
     configured = bench_sysid.with_options(task_runner=task_runner(runner, workers, dask_address))
-    result: dict[str, Any] = configured(datasets, models, seeds, str(out_json), str(store), options)
+    result: dict[str, Any] = configured(
+        datasets, models, seeds, str(out_json), str(store), options, resume
+    )
     return result

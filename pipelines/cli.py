@@ -271,6 +271,13 @@ def bench_sysid(
         str | None, typer.Option(help="Scheduler of an existing Dask cluster (tcp://...).")
     ] = None,
     store: StoreOption = DEFAULT_STORE,
+    resume: Annotated[
+        bool,
+        typer.Option(
+            help="Skip the jobs an interrupted run of the same configuration finished "
+            "(its rows are in <json stem>.partial.jsonl)."
+        ),
+    ] = False,
 ) -> None:
     """Train and free-simulate models over datasets and seeds; track them in MLflow, write
     JSON, markdown and HTML."""
@@ -280,23 +287,24 @@ def bench_sysid(
     _check_runner(runner)
     seed_list = parse_seeds(seeds)
     _check_tracking()
+    from pipelines.preflight import require_test_data
+
     try:
         _ensure_datasets(names, store)
+        require_test_data(store, names)
     except DataError as error:
         _fail(error)
     apply_prefect_defaults()
     from pipelines.bench_sysid import markdown_table, run_benchmark
 
-    result = run_benchmark(
-        names,
-        model_names,
-        seed_list,
-        json_path,
-        store,
-        runner=runner,  # type: ignore[arg-type]
-        workers=workers,
-        dask_address=dask_address,
-    )
+    try:
+        result = run_benchmark(
+            names, model_names, seed_list, json_path, store,
+            runner=runner,  # type: ignore[arg-type]
+            workers=workers, dask_address=dask_address, resume=resume,
+        )  # fmt: skip
+    except DataError as error:  # a partial file of another configuration to resume
+        _fail(error)
     console.print(markdown_table(result["summary"]), soft_wrap=True, markup=False)
     console.print(
         f"wrote {json_path}, {json_path.with_suffix('.md')}, .html and figures; "
@@ -534,10 +542,12 @@ def models_verify(
 ) -> None:
     """Load champions through MLflow, predict their test data, compare with the logged RMSE."""
     _check_tracking()
+    from pipelines.liveness import mark_stale_runs
     from pipelines.registry import champions, verify_champion
     from pipelines.tracking import use_tracking_store
 
     use_tracking_store()
+    mark_stale_runs()
     failed = False
     for name in names or [n for n, _, _ in champions()]:
         check = verify_champion(name, store)

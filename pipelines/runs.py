@@ -22,6 +22,7 @@ from pathlib import Path
 import pandas as pd
 
 from pipelines.figures import learning_curve_figure, prediction_figure
+from pipelines.liveness import tracked_run
 from pipelines.registry import log_pyfunc, register, registered_name
 from pipelines.training import TrainingResult
 from sysid.evaluate import ExperimentPrediction
@@ -73,7 +74,7 @@ def record_training(
         "seed": str(row.seed),
         "git_commit": git_commit,
     }
-    with mlflow.start_run(
+    with tracked_run(
         experiment_id=experiment_id,
         run_name=f"{row.dataset}-{row.model}-seed{row.seed}",
         parent_run_id=parent_run_id,

@@ -9,13 +9,13 @@ from pathlib import Path
 import pytest
 import typer
 
-from pipelines.bench_sysid import markdown_table, run_benchmark
+from pipelines.bench_sysid import bench_sysid, markdown_table, run_benchmark
 from pipelines.cli import parse_seeds
 from pipelines.training import train_and_evaluate
-from sysid.data import Dataset, Protocol
+from sysid.data import DataError, Dataset, Protocol, write_dataset
 from sysid.models import model_configuration
 from sysid.prssm import PRSSM
-from tests.conftest import store_with
+from tests.conftest import make_experiment, store_with
 
 
 def test_benchmark_outputs(tmp_path: Path) -> None:
@@ -39,6 +39,9 @@ def test_benchmark_outputs(tmp_path: Path) -> None:
             "seconds_per_1000_iterations",
             "failure",
             "note",
+            "run_id",
+            "registered_model",
+            "registered_version",
         }
         assert row["rmse"] > 0 and 0 <= row["coverage95"] <= 1
         assert row["note"] is None  # no GP fit had to restart
@@ -177,3 +180,32 @@ def test_an_existing_dask_scheduler_runs_the_grid(tmp_path: Path) -> None:
             runner="dask", dask_address=cluster.scheduler_address,
         )  # fmt: skip
     assert [r["rmse"] for r in one["rows"]] == [r["rmse"] for r in two["rows"]]
+
+
+def test_a_dataset_without_test_data_is_refused_before_training(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``deft ingest --csv`` takes ``--test-fraction 0``; the benchmark cannot score that."""
+    from typer.testing import CliRunner
+
+    from pipelines.cli import app
+
+    def never(*args: object, **kwargs: object) -> None:
+        raise AssertionError("training started")
+
+    store = store_with(tmp_path / "store", "furnace")
+    untested = Dataset("untested", (make_experiment(samples=40),), Protocol(2, 2))
+    write_dataset(untested, store)
+    monkeypatch.setattr("pipelines.bench_sysid.train_and_evaluate", never)
+    out = tmp_path / "b.json"
+    with pytest.raises(DataError, match="dataset=untested: dataset 'untested' has no test data"):
+        bench_sysid(["furnace", "untested"], ["arx"], [1], str(out), str(store))
+    result = CliRunner().invoke(
+        app,
+        ["bench", "sysid", "--datasets", "furnace,untested", "--models", "arx", "--seeds", "1",
+         "--json", str(out), "--store", str(store)],
+    )  # fmt: skip
+    assert result.exit_code == 1
+    (line,) = result.output.strip().splitlines()
+    assert "dataset 'untested' has no test data" in line and "Traceback" not in result.output
+    assert not out.exists()

@@ -1,0 +1,112 @@
+"""MLflow runs that end with the process that started them.
+
+A run opened with :func:`tracked_run` carries the host, pid and process start time as tags
+and ends ``KILLED`` when a ``KeyboardInterrupt`` or ``SystemExit`` (Ctrl-C, SIGTERM turned
+into an interrupt) leaves it, ``FAILED`` on any other exception. MLflow's own
+``with mlflow.start_run()`` marks an interrupt ``FAILED``, and a SIGKILLed process ends
+nothing: :func:`mark_stale_runs` then marks a run ``FAILED`` once its process is gone.
+"""
+
+from __future__ import annotations
+
+import socket
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import TYPE_CHECKING, Any
+
+import psutil
+
+if TYPE_CHECKING:
+    from mlflow import ActiveRun
+
+HOST_TAG, PID_TAG, STARTED_TAG = "deft.host", "deft.pid", "deft.pid_started"
+STALE_TAG = "deft.stale"
+START_TOLERANCE = 1.0
+"""Seconds a live process' start time may differ from the tag (psutil rounds to ticks)."""
+
+
+def process_tags() -> dict[str, str]:
+    """This process' host, pid and start time (a reused pid has another start time)."""
+    me = psutil.Process()
+    return {
+        HOST_TAG: socket.gethostname(),
+        PID_TAG: str(me.pid),
+        STARTED_TAG: repr(me.create_time()),
+    }
+
+
+@contextmanager
+def tracked_run(**start_run: Any) -> Iterator[ActiveRun]:
+    """``mlflow.start_run(**start_run)`` with :func:`process_tags`, ended ``FINISHED``,
+    ``KILLED`` (interrupt or exit) or ``FAILED`` (any other exception)."""
+    import mlflow
+
+    tags = process_tags() | (start_run.pop("tags", None) or {})
+    run = mlflow.start_run(tags=tags, **start_run)
+    status = "FINISHED"
+    try:
+        yield run
+    except (KeyboardInterrupt, SystemExit):
+        status = "KILLED"
+        raise
+    except BaseException:
+        status = "FAILED"
+        raise
+    finally:
+        active = mlflow.active_run()
+        if active is not None and active.info.run_id == run.info.run_id:
+            mlflow.end_run(status)
+
+
+def _process_gone(tags: dict[str, str]) -> bool:
+    """Whether the tagged process no longer runs (False when the tags are not ours)."""
+    try:
+        pid, started = int(tags[PID_TAG]), float(tags[STARTED_TAG])
+    except (KeyError, ValueError):
+        return False
+    try:
+        process = psutil.Process(pid)
+        if process.status() == psutil.STATUS_ZOMBIE:
+            return True
+        started_here: float = process.create_time()
+        return abs(started_here - started) > START_TOLERANCE
+    except psutil.NoSuchProcess:
+        return True
+    except psutil.AccessDenied:  # another user's live process
+        return False
+
+
+def mark_stale_runs() -> int:
+    """Mark ``FAILED`` every ``RUNNING`` run (all experiments of the configured store) whose
+    process on this host is gone; print how many. Runs of other hosts are left alone: their
+    processes cannot be checked from here.
+
+    Returns:
+        How many runs it marked.
+    """
+    import mlflow
+
+    client = mlflow.MlflowClient()
+    experiments = [e.experiment_id for e in client.search_experiments()]
+    host = socket.gethostname().replace("'", "")
+    query = f"attributes.status = 'RUNNING' and tags.`{HOST_TAG}` = '{host}'"
+    stale: list[str] = []
+    token = None
+    while experiments:
+        page = client.search_runs(experiments, query, max_results=1000, page_token=token)
+        for run in page:
+            if _process_gone(run.data.tags):
+                stale.append(run.info.run_id)
+        token = page.token
+        if not token:
+            break
+    for run_id in stale:
+        client.set_tag(run_id, STALE_TAG, "its process ended without ending the run")
+        client.set_terminated(run_id, "FAILED")
+    if stale:
+        print(
+            f"marked {len(stale)} stale MLflow run(s) FAILED (their process on {host} is gone)",
+            file=sys.stderr,
+        )
+    return len(stale)

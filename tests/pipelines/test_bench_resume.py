@@ -1,0 +1,171 @@
+"""An interrupted ``deft bench sysid`` keeps its finished rows; ``--resume`` does the rest."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from mlflow.entities import Run
+from typer.testing import CliRunner
+
+from pipelines.bench_sysid import run_benchmark
+from pipelines.cli import app
+from pipelines.partial import partial_path
+from sysid.data import read_dataset, stored_sha256, write_dataset
+from sysid.data.store import dataset_dir
+from tests.conftest import REPO, store_with
+
+# ARX trains in milliseconds; recording a row (MLflow run, pyfunc model, registration) takes
+# seconds: time to kill the process between two rows
+GRID = ["--datasets", "furnace", "--models", "arx", "--seeds", "1,2,3"]
+
+
+@pytest.fixture
+def prefect_api(monkeypatch: pytest.MonkeyPatch) -> str:
+    """The test harness' Prefect API, for subprocesses and the CLI in this process."""
+    from prefect.settings import PREFECT_API_URL
+
+    url = str(PREFECT_API_URL.value())
+    monkeypatch.setenv("PREFECT_API_URL", url)
+    return url
+
+
+def _finished_lines(path: Path) -> list[str]:
+    text = path.read_text() if path.exists() else ""
+    return text.split("\n")[:-1]  # only lines with their newline
+
+
+def _kill_after_first_row(args: list[str], partial: Path, timeout: float = 180.0) -> None:
+    """Run ``deft ARGS`` and SIGKILL it once the partial file holds a row (header + 1)."""
+    child = subprocess.Popen(
+        [sys.executable, "-m", "pipelines.cli", *args],
+        cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + timeout
+    try:
+        while len(_finished_lines(partial)) < 2:
+            if child.poll() is not None:
+                pytest.fail(f"the benchmark ended ({child.returncode}) first: {child.stderr}")
+            if time.monotonic() > deadline:
+                pytest.fail("no finished row in time")
+            time.sleep(0.02)
+        child.send_signal(signal.SIGKILL)
+    finally:
+        child.kill()
+        child.wait()
+
+
+def _runs(name: str) -> list[Run]:
+    import mlflow
+
+    return list(
+        mlflow.MlflowClient().search_runs(
+            [e.experiment_id for e in mlflow.MlflowClient().search_experiments()],
+            f"attributes.run_name = '{name}'",
+        )
+    )
+
+
+def test_a_killed_benchmark_keeps_its_rows_and_resume_finishes_the_rest(
+    tmp_path: Path, own_tracking_store: str, prefect_api: str
+) -> None:
+    import mlflow
+
+    store = store_with(tmp_path / "store", "furnace")
+    out = tmp_path / "bench.json"
+    args = ["bench", "sysid", *GRID, "--json", str(out), "--store", str(store)]
+    partial = partial_path(out)
+    _kill_after_first_row(args, partial)
+
+    assert not out.exists()  # the final outputs come at the end
+    header, *finished = (json.loads(line) for line in _finished_lines(partial))
+    assert [r["row"]["seed"] for r in finished] == [1]
+    killed_parent = mlflow.get_run(header["parent_run_id"])
+    assert killed_parent.info.status == "RUNNING"  # SIGKILL ends nothing
+    with partial.open("a") as file:  # the process may die in the middle of a line
+        file.write('{"row": {"dataset": "furn')
+
+    # a changed dataset is not resumed: its rows would mix two datasets
+    saved = tmp_path / "furnace-saved"
+    shutil.copytree(dataset_dir(store, "furnace"), saved)
+    original = read_dataset(store, "furnace")
+    first = original.experiments[0]
+    changed = dataclasses.replace(first, y=first.y + 0.01)
+    write_dataset(dataclasses.replace(original, experiments=(changed, *original.experiments[1:])),
+                  store)  # fmt: skip
+    refused = CliRunner().invoke(app, [*args, "--resume"])
+    assert refused.exit_code == 1, refused.output
+    assert "bench.partial.jsonl" in refused.output and "dataset_sha256.furnace" in refused.output
+    shutil.rmtree(dataset_dir(store, "furnace"))
+    shutil.copytree(saved, dataset_dir(store, "furnace"))
+    assert stored_sha256(store, "furnace") == header["config"]["dataset_sha256"]["furnace"]
+
+    resumed = CliRunner().invoke(app, [*args, "--resume"])
+    assert resumed.exit_code == 0, resumed.output
+
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["seed"] for r in rows] == [1, 2, 3]  # grid order
+    kept = {k: v for k, v in rows[0].items() if k in finished[0]["row"]}
+    assert kept == finished[0]["row"]  # the same row, timings included: not trained again
+    assert rows[0]["run_id"] == finished[0]["run_id"]
+    assert [len(_runs(f"furnace-arx-seed{s}")) for s in (1, 2, 3)] == [1, 1, 1]
+    versions = mlflow.MlflowClient().search_model_versions("name = 'furnace-arx'")
+    assert sorted(str(v.version) for v in versions) == ["1", "2", "3"]  # each row once
+    assert [r["registered_version"] for r in rows] == ["1", "2", "3"]
+    (new_parent,) = [r for r in _runs("bench-bench") if r.info.run_id != killed_parent.info.run_id]
+    assert new_parent.data.tags["resumed_from"] == killed_parent.info.run_id
+    assert new_parent.info.status == "FINISHED"
+    stale = mlflow.get_run(killed_parent.info.run_id)
+    assert stale.info.status == "FAILED" and "deft.stale" in stale.data.tags
+    assert not partial.exists()  # the final JSON holds every row
+    assert "| furnace |" in out.with_suffix(".md").read_text()
+
+
+def test_an_interrupt_ends_the_runs_killed_and_keeps_the_finished_row(
+    tmp_path: Path, own_tracking_store: str
+) -> None:
+    """A real SIGINT to this process while it records the second row (what Ctrl-C does)."""
+    import mlflow
+
+    store = store_with(tmp_path / "store", "furnace")
+    out = tmp_path / "bench.json"
+    partial = partial_path(out)
+
+    done = threading.Event()
+
+    def interrupt_while_recording_the_second_row() -> None:
+        while not done.is_set():
+            if _runs("furnace-arx-seed2"):  # its nested run is open
+                os.kill(os.getpid(), signal.SIGINT)
+                return
+            time.sleep(0.02)
+
+    watcher = threading.Thread(target=interrupt_while_recording_the_second_row, daemon=True)
+    watcher.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run_benchmark(["furnace"], ["arx"], [1, 2, 3], out, store)
+    finally:
+        done.set()
+        watcher.join()
+    header, finished = (json.loads(line) for line in _finished_lines(partial))
+    parent = header["parent_run_id"]
+    assert mlflow.get_run(parent).info.status == "KILLED"
+    children = {
+        r.info.run_name: r.info.status
+        for r in mlflow.MlflowClient().search_runs(
+            [mlflow.get_run(parent).info.experiment_id], f"tags.mlflow.parentRunId = '{parent}'"
+        )
+    }
+    # the row recorded when the interrupt came is KILLED, none is left RUNNING or FAILED
+    assert children == {"furnace-arx-seed1": "FINISHED", "furnace-arx-seed2": "KILLED"}
+    assert finished["row"]["seed"] == 1 and not out.exists()
