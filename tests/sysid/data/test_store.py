@@ -181,15 +181,13 @@ def test_parallel_writes_of_prefix_named_datasets_stay_intact(tmp_path: Path) ->
     ]
 
 
-@pytest.mark.parametrize("token", ["0123456789ab"])
-def test_backup_left_by_a_kill_is_restored_for_its_own_dataset_only(
-    tmp_path: Path, token: str
-) -> None:
+def test_backup_left_by_a_kill_is_restored_for_its_own_dataset_only(tmp_path: Path) -> None:
+    # Earlier versions named backups the same way: .old-NAME-<12 hex digits>.
     a, b = (versioned(name, 0) for name in PREFIXED)
     write_dataset(a, tmp_path)
     write_dataset(b, tmp_path)
     files_b = snapshot(tmp_path / f"dataset={b.name}")
-    backup = tmp_path / f".old-{b.name}-{token}"  # a kill between the two renames of B's swap
+    backup = tmp_path / f".old-{b.name}-0123456789ab"  # a kill between B's two swap renames
     os.rename(tmp_path / f"dataset={b.name}", backup)
     statuses = [write_dataset(versioned(a.name, v), tmp_path).status for v in (1, 0)]
     assert snapshot(backup) == files_b  # writing A left B's backup alone
