@@ -52,7 +52,9 @@ PYTHON="$(dirname -- "$MLFLOW")/python"
 [[ -n "${DEFT_MLFLOW_ARTIFACTS_DESTINATION:-}" ]] ||
     die "set DEFT_MLFLOW_ARTIFACTS_DESTINATION to the shared artifact root (see -h)"
 
-# The URI travels in the environment, not argv, so a password never shows in `ps`.
+# The URI travels in the environment, never in argv, so a password never shows in `ps`:
+# here to the check, below to `mlflow server` (MLFLOW_BACKEND_STORE_URI is its
+# --backend-store-uri), which hands it to its uvicorn workers in their environment too.
 DEFT_CHECK_URI="$DEFT_MLFLOW_BACKEND" "$PYTHON" - <<'EOF' || exit 1
 import os
 import sys
@@ -95,8 +97,8 @@ fi
 # Job execution spawns a Huey consumer per server; nothing here uses it and 2 cores are few.
 export MLFLOW_SERVER_ENABLE_JOB_EXECUTION="${MLFLOW_SERVER_ENABLE_JOB_EXECUTION:-false}"
 
+export MLFLOW_BACKEND_STORE_URI=$DEFT_MLFLOW_BACKEND
 exec "$MLFLOW" server \
-    --backend-store-uri "$DEFT_MLFLOW_BACKEND" \
     --serve-artifacts \
     --artifacts-destination "$ARTIFACTS" \
     --host "${DEFT_MLFLOW_HOST:-127.0.0.1}" \

@@ -568,20 +568,28 @@ def ui(
     port: Annotated[int, typer.Option(help="Port on 127.0.0.1.")] = 5000,
 ) -> None:
     """The MLflow UI on the configured tracking store (embedded SQLite by default)."""
+    import os
     import subprocess
     import sys
 
-    from pipelines.tracking import artifact_root, tracking_uri
+    from pipelines.tracking import artifact_root, redacted, tracking_uri
 
     _check_tracking()
     uri = tracking_uri()
+    # The store URI (a database's holds its password) goes in the environment, where `ps`
+    # does not show it; mlflow hands it to its uvicorn workers the same way.
+    env = os.environ | {"MLFLOW_BACKEND_STORE_URI": uri}
+    if (root := artifact_root(uri)) is not None:
+        env["MLFLOW_DEFAULT_ARTIFACT_ROOT"] = root
+    # One worker: uvicorn's supervisor kills workers still importing after 5 s on a busy
+    # machine, and restarts them forever; one user needs no more.
     command = [
-        sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri,
-        "--default-artifact-root", artifact_root(), "--host", "127.0.0.1", "--port", str(port),
+        sys.executable, "-m", "mlflow", "ui", "--host", "127.0.0.1", "--port", str(port),
+        "--workers", "1",
     ]  # fmt: skip
-    console.print(f"MLflow UI on http://127.0.0.1:{port} ({uri}); Ctrl-C stops it")
+    console.print(f"MLflow UI on http://127.0.0.1:{port} ({redacted(uri)}); Ctrl-C stops it")
     try:
-        raise typer.Exit(subprocess.call(command))
+        raise typer.Exit(subprocess.call(command, env=env))
     except KeyboardInterrupt:
         raise typer.Exit(0) from None
 

@@ -1,7 +1,11 @@
 """Server mode end to end: a real PostgreSQL, ``mlflow/server.sh`` and ``deft bench sysid``.
 
 Runs with ``make test-integration``; skipped where PostgreSQL's server binaries are not
-installed (``apt-get install postgresql``).
+installed (``apt-get install postgresql``), failed there instead with
+``DEFT_REQUIRE_POSTGRES=1`` (CI: ``.ci/run`` installs them).
+
+The dev cluster trusts local connections, so a URI may carry any password: the tests give
+one (:data:`PASSWORD`) and check it never shows, in messages or in a process's argv.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import pytest
 
 from pipelines.tracking import EXPERIMENT
 from tests.conftest import REPO
+from tests.pipelines.test_tracking import command_lines, start_ui, wait_for_health
 
 SERVER_SH = REPO / "mlflow" / "server.sh"
 POSTGRES_DEV = REPO / "mlflow" / "postgres-dev.sh"
@@ -34,6 +39,7 @@ MISSING = (
     "PostgreSQL server binaries (initdb, pg_ctl) not found: install them with "
     "`apt-get install postgresql` (or set PG_BIN to their folder)"
 )
+PASSWORD = "s3cret-pw"
 
 
 @dataclass(frozen=True)
@@ -41,6 +47,11 @@ class Cluster:
     folder: Path
     port: int
     uri: str
+
+    @property
+    def secret_uri(self) -> str:
+        """:attr:`uri` with :data:`PASSWORD` (the cluster accepts any)."""
+        return self.uri.replace("postgres@", f"postgres:{PASSWORD}@")
 
 
 def postgres_bin() -> Path | None:
@@ -63,6 +74,8 @@ def postgres_bin() -> Path | None:
 def pg_bin() -> Path:
     found = postgres_bin()
     if found is None:
+        if os.environ.get("DEFT_REQUIRE_POSTGRES") == "1":
+            pytest.fail(MISSING)
         pytest.skip(MISSING)
     return found
 
@@ -120,7 +133,7 @@ def server(cluster: Cluster, tmp_path_factory: pytest.TempPathFactory) -> Iterat
     artifacts, port = folder / "artifacts", free_port()
     env = env_without(
         "MLFLOW_",
-        DEFT_MLFLOW_BACKEND=cluster.uri,
+        DEFT_MLFLOW_BACKEND=cluster.secret_uri,
         DEFT_MLFLOW_ARTIFACTS_DESTINATION=str(artifacts),
         DEFT_MLFLOW_HOST="127.0.0.1",
         DEFT_MLFLOW_PORT=str(port),
@@ -144,9 +157,13 @@ def server(cluster: Cluster, tmp_path_factory: pytest.TempPathFactory) -> Iterat
                 pass
             assert time.monotonic() < deadline, f"no /health in 120 s:\n{log.read_text()}"
             time.sleep(0.5)
+        lines = command_lines(process.pid)
+        assert len(lines) >= 2, lines  # mlflow server, its uvicorn
+        assert not [line for line in lines if PASSWORD in line], "a password in argv"
         yield Server(uri, artifacts)
     finally:
         stop_group(process)
+        assert PASSWORD not in log.read_text(), "the server's log shows the password"
 
 
 def stop_group(process: subprocess.Popen[bytes]) -> None:
@@ -258,3 +275,22 @@ def test_a_stopped_database_is_refused_quickly(pg_bin: Path, tmp_path: Path) -> 
         assert refused.returncode == 1, refused.stdout + refused.stderr
         assert "does not answer" in refused.stderr and "postgres:***@" in refused.stderr
         assert "s3cret" not in refused.stdout + refused.stderr
+
+
+@pytest.mark.integration
+def test_ui_on_postgresql_keeps_the_password_out_of_sight(cluster: Cluster, tmp_path: Path) -> None:
+    """`deft ui` on a database URI with a password: it serves, the message hides the
+    password, and no process of its tree has it in argv (`ps` shows argv to every user)."""
+    port, log = free_port(), tmp_path / "ui.log"
+    env = env_without("MLFLOW_", MLFLOW_TRACKING_URI=cluster.secret_uri)
+    ui = start_ui(port, env, log)
+    try:
+        wait_for_health(ui, port, log)
+        lines = command_lines(ui.pid)
+        assert len(lines) >= 3, lines  # deft ui, mlflow server, uvicorn
+        assert not [line for line in lines if PASSWORD in line], "a password in argv"
+    finally:
+        stop_group(ui)
+    shown = log.read_text().replace("\n", "")  # the console wraps long lines
+    assert f"MLflow UI on http://127.0.0.1:{port}" in shown and "postgres:***@127.0.0.1" in shown
+    assert PASSWORD not in shown
