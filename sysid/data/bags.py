@@ -42,8 +42,6 @@ from typing import Any
 import numpy as np
 import yaml
 from numpy.typing import NDArray
-from rosbags.highlevel import AnyReader
-from rosbags.typesys import Stores, get_typestore
 
 from sysid.data.errors import DataError
 from sysid.data.experiment import Channel, Dataset, Experiment, Protocol, Provenance, Split
@@ -248,6 +246,9 @@ def read_channels(
     """
     times: list[list[int]] = [[] for _ in mapping.channels]
     values: list[list[float]] = [[] for _ in mapping.channels]
+    from rosbags.highlevel import AnyReader  # loaded when a bag is read
+    from rosbags.typesys import Stores, get_typestore
+
     try:
         reader = AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()

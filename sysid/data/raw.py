@@ -11,15 +11,16 @@ from __future__ import annotations
 import hashlib
 import re
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
-import scipy.io
 
 from sysid.data.errors import DataError
+
+if TYPE_CHECKING:  # pandas and scipy load when a file is read: `deft datasets list` stays fast
+    import pandas as pd
 
 ColumnRef = str | int
 TABLE_SUFFIXES = (".dat", ".txt")
@@ -81,6 +82,9 @@ def _load(path: Path) -> tuple[str, Any]:
     suffix = path.suffix.lower()
     if suffix not in SUFFIXES:
         raise DataError(path, f"unknown format '{suffix}' (known: {', '.join(SUFFIXES)}, ROS bags)")
+    import pandas as pd
+    import scipy.io
+
     try:
         if suffix == ".mat":
             return "mat", scipy.io.loadmat(path)
@@ -104,6 +108,8 @@ def header(path: str | Path) -> list[str]:
         The names; empty for a whitespace table or MAT file (no header) and for a file that
         cannot be read (:func:`read_columns` says why).
     """
+    import pandas as pd
+
     path = Path(path)
     try:
         if path.suffix.lower() == ".csv":
