@@ -53,10 +53,11 @@ def on_hard_exit(hook: Callable[[], None]) -> Callable[[], None]:
 
 
 def _spared() -> set[int]:
+    """The shared Prefect server, and this process' watcher (it cleans up after us)."""
     from pipelines.prefect_server import read_state
 
     state = read_state()
-    return {state.pid} if state is not None else set()
+    return ({state.pid} if state is not None else set()) | set(_watcher_pids)
 
 
 def _stop(processes: list[psutil.Process], timeout: float) -> None:
@@ -123,10 +124,12 @@ def start_watcher() -> subprocess.Popen[bytes]:
     os.close(read_end)
     global _watch_pipe
     _watch_pipe = write_end  # open until this process ends (not inheritable: PEP 446)
+    _watcher_pids.append(watcher.pid)
     return watcher
 
 
 _watch_pipe: int | None = None
+_watcher_pids: list[int] = []
 
 
 def _watch(parent_pid: int) -> None:

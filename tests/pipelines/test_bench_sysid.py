@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import typer
 
@@ -104,15 +106,34 @@ def test_history_longer_than_a_test_experiment_fails_before_training(
         train_and_evaluate(short, "prssm", 1)
 
 
+def _unstable_dataset() -> Dataset:
+    """y_t = 1.5 y_{t-1} + u_t: ARX identifies the unstable pole, and 1.5^2000 overflows."""
+    rng = np.random.default_rng(0)
+    u = rng.standard_normal(40)
+    y = np.zeros(40)
+    for t in range(1, 40):
+        y[t] = 1.5 * y[t - 1] + u[t - 1]
+    train = make_experiment("train", samples=40)
+    test = make_experiment("test", "test", samples=2000, seed=1)
+    return Dataset(
+        name="unstable",
+        experiments=(
+            dataclasses.replace(train, u=np.column_stack([u, u]), y=y[:, None]),
+            test,
+        ),
+        protocol=Protocol(history_u=1, history_y=1),
+    )
+
+
 def test_a_diverging_free_simulation_is_a_row_not_a_crash(tmp_path: Path) -> None:
-    """ARX identified on SARCOS is unstable: its free simulation overflows."""
-    store = store_with(tmp_path / "store", "sarcos")
-    result = run_benchmark(["sarcos"], ["arx"], [1], tmp_path / "b.json", store)
+    store = tmp_path / "store"
+    write_dataset(_unstable_dataset(), store)
+    result = run_benchmark(["unstable"], ["arx"], [1], tmp_path / "b.json", store)
     (row,) = result["rows"]
     assert row["rmse"] is None and "non-finite prediction" in row["failure"]
     (summary,) = result["summary"]
     assert summary["rmse_mean"] is None and summary["diverged"] == 1
-    assert "| sarcos | diverged (1/1 seeds) |" in (tmp_path / "b.md").read_text()
+    assert "| unstable | diverged (1/1 seeds) |" in (tmp_path / "b.md").read_text()
 
 
 def test_markdown_marks_the_best_per_row() -> None:
