@@ -105,7 +105,8 @@ def load_mapping(path: str | Path) -> BagMapping:
     try:
         raw = yaml.safe_load(path.read_text())
     except yaml.YAMLError as error:
-        raise DataError(path, f"invalid YAML: {error}") from error
+        where = " ".join(str(error).split())  # yaml's multi-line report, on one line
+        raise DataError(path, f"invalid YAML: {where}") from error
     if (
         not isinstance(raw, dict)
         or not isinstance(raw.get("channels"), dict)

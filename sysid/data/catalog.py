@@ -195,7 +195,8 @@ def load_catalog(path: str | Path) -> dict[str, dict[str, Any]]:
     try:
         raw = yaml.safe_load(path.read_text())
     except yaml.YAMLError as error:
-        raise DataError(path, f"invalid YAML: {error}") from error
+        where = " ".join(str(error).split())  # yaml's multi-line report, on one line
+        raise DataError(path, f"invalid YAML: {where}") from error
     entries = raw.get("datasets") if isinstance(raw, dict) else None
     if not isinstance(entries, dict):
         raise DataError(path, "the catalog needs a top-level 'datasets' table")
