@@ -83,10 +83,11 @@ def _load(path: Path) -> tuple[str, Any]:
     if suffix not in SUFFIXES:
         raise DataError(path, f"unknown format '{suffix}' (known: {', '.join(SUFFIXES)}, ROS bags)")
     import pandas as pd
-    import scipy.io
 
     try:
         if suffix == ".mat":
+            import scipy.io
+
             return "mat", scipy.io.loadmat(path)
         if suffix == ".csv":
             return "table", pd.read_csv(path, skipinitialspace=True)
