@@ -218,7 +218,8 @@ def test_usage_errors(store: Path) -> None:
 
 
 def test_installed_entry_point_runs_the_flow_without_a_server(tmp_path: Path) -> None:
-    """The real ``deft`` script in a fresh process: Prefect starts its own temporary server."""
+    """The real ``deft`` script in a fresh process with no Prefect API set: it finds (or
+    starts) Deft's local Prefect server."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_API")}
     done = subprocess.run(
         [str(DEFT), "ingest", "actuator", "sarcos", "--store", str(tmp_path)],
