@@ -24,6 +24,8 @@ from prefect.cache_policies import NO_CACHE
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from pipelines.figures import write_html
+from pipelines.liveness import mark_stale_runs, tracked_run
+from pipelines.partial import resumable_run
 from pipelines.runners import one_torch_thread
 from pipelines.tracking import git_commit, use_tracking_store
 from policies.ddopg import Ddopg, DdopgConfig, default_config
@@ -230,12 +232,36 @@ def markdown_table(summary: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _record_job(experiment: str, parent_run_id: str, job: dict[str, Any]) -> str:
+    """One (env, algorithm, seed) as a nested run with its learning curve; its id."""
+    import mlflow
+
+    row = job["row"]
+    with tracked_run(
+        experiment_id=experiment, run_name=f"{row['env']}-{row['algo']}-seed{row['seed']}",
+        nested=True, parent_run_id=parent_run_id, tags={"env": row["env"], "algo": row["algo"]},
+    ) as child:  # fmt: skip
+        mlflow.log_params({"env": row["env"], "algo": row["algo"], "seed": row["seed"]})
+        log_curve(child.info.run_id, job["curve"])
+        final = {"final_return": row["final_return"], "seconds": row["seconds"]}
+        if row["steps_to_95"] is not None:
+            final["steps_to_95"] = float(row["steps_to_95"])
+        mlflow.log_metrics(final)
+        return str(child.info.run_id)
+
+
 @flow(name="bench-ddopg", task_runner=ThreadPoolTaskRunner(max_workers=1))
 def bench_ddopg(
     envs: list[str], algorithms: list[str], seeds: list[int], steps: int, out_json: str,
+    resume: bool = False,
 ) -> dict[str, Any]:  # fmt: skip
     """Run every (env, algorithm, seed); write ``out_json``, ``<stem>.md`` and
-    ``<stem>-figures/<env>.html``; track a parent run with a nested run per job."""
+    ``<stem>-figures/<env>.html``; track a parent run with a nested run per job.
+
+    Each finished job is recorded as it finishes and kept in ``<stem>.partial.jsonl``
+    (:mod:`pipelines.partial`); ``resume`` skips the ones an interrupted run of the same
+    configuration finished.
+    """
     import mlflow
 
     for name in envs:
@@ -244,59 +270,57 @@ def bench_ddopg(
     if steps < 1:
         raise ValueError(f"the step budget must be positive, got {steps}")
     out = Path(out_json)
-    experiment = use_tracking_store("deft-policies")
-    jobs = [
-        train_job.submit(env_name, algorithm, seed, steps)
-        for env_name in envs
-        for algorithm in algorithms
-        for seed in seeds
-    ]
-    results = [job.result() for job in jobs]
-    rows = [r["row"] for r in results]
-    summary = summarize(rows)
-    result = {
-        "rows": rows,
-        "summary": summary,
-        "curves": [r["curve"] | {k: r["row"][k] for k in ("env", "algo", "seed")} for r in results],
-        "config": {
-            "envs": envs, "algorithms": algorithms, "seeds": seeds, "steps": steps,
-            "horizons": {e: horizon_of(e) for e in envs},
-            "ddopg": {
-                f"{e}/{a}": asdict(ddopg_config(a, e))
-                for e in envs
-                for a in algorithms
-                if a.startswith("ddopg")
-            },
+    config = {
+        "envs": envs, "algorithms": algorithms, "seeds": seeds, "steps": steps,
+        "horizons": {e: horizon_of(e) for e in envs},
+        "ddopg": {
+            f"{e}/{a}": asdict(ddopg_config(a, e))
+            for e in envs
+            for a in algorithms
+            if a.startswith("ddopg")
         },
     }  # fmt: skip
-    figure_dir = out.parent / f"{out.stem}-figures"
-    figures = {f"{e}.html": curve_figure(e, results, steps) for e in envs}
-    for name, figure in figures.items():
-        write_html(figure, figure_dir / name)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    for path, text in ((out, json.dumps(result, indent=2)), (out.with_suffix(".md"),
-                       markdown_table(summary))):  # fmt: skip
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(text)
-        tmp.replace(path)
-    with mlflow.start_run(experiment_id=experiment, run_name=f"bench-ddopg-{out.stem}") as parent:
+    experiment = use_tracking_store("deft-policies")
+    mark_stale_runs()
+    grid = [(e, a, s) for e in envs for a in algorithms for s in seeds]
+    records: list[dict[str, Any]] = []
+    with resumable_run(
+        out, config, ("env", "algo", "seed"), resume=resume,
+        experiment_id=experiment, run_name=f"bench-ddopg-{out.stem}",
+    ) as bench:  # fmt: skip
         mlflow.log_params(
             {"envs": ",".join(envs), "algorithms": ",".join(algorithms),
              "seeds": json.dumps(seeds), "steps": steps, "git_commit": git_commit()}
         )  # fmt: skip
-        for job in results:
-            row = job["row"]
-            with mlflow.start_run(
-                experiment_id=experiment, run_name=f"{row['env']}-{row['algo']}-seed{row['seed']}",
-                nested=True, parent_run_id=parent.info.run_id,
-                tags={"env": row["env"], "algo": row["algo"]},
-            ) as child:  # fmt: skip
-                mlflow.log_params({"env": row["env"], "algo": row["algo"], "seed": row["seed"]})
-                log_curve(child.info.run_id, job["curve"])
-                final = {"final_return": row["final_return"], "seconds": row["seconds"]}
-                if row["steps_to_95"] is not None:
-                    final["steps_to_95"] = float(row["steps_to_95"])
-                mlflow.log_metrics(final)
+        futures = {key: train_job.submit(*key, steps) for key in grid if key not in bench.done}
+        for key in grid:
+            if key in bench.done:
+                records.append(bench.done[key])
+                continue
+            job = futures[key].result()
+            record = job | {"run_id": _record_job(experiment, bench.parent.info.run_id, job)}
+            bench.append(record)
+            records.append(record)
+        rows = [r["row"] | {"run_id": r["run_id"]} for r in records]
+        summary = summarize(rows)
+        result = {
+            "rows": rows,
+            "summary": summary,
+            "curves": [
+                r["curve"] | {k: r["row"][k] for k in ("env", "algo", "seed")} for r in records
+            ],
+            "config": config,
+        }
+        figure_dir = out.parent / f"{out.stem}-figures"
+        figures = {f"{e}.html": curve_figure(e, records, steps) for e in envs}
+        for name, figure in figures.items():
+            write_html(figure, figure_dir / name)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        for path, text in ((out, json.dumps(result, indent=2)), (out.with_suffix(".md"),
+                           markdown_table(summary))):  # fmt: skip
+            tmp = path.with_name(path.name + ".tmp")
+            tmp.write_text(text)
+            tmp.replace(path)
         mlflow.log_artifact(str(out))
         mlflow.log_artifact(str(out.with_suffix(".md")))
         for name, figure in figures.items():

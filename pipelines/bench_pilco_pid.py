@@ -21,6 +21,8 @@ from prefect.cache_policies import NO_CACHE
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from pipelines.figures import write_html
+from pipelines.liveness import mark_stale_runs, tracked_run
+from pipelines.partial import resumable_run
 from pipelines.policy_registry import register_iteration
 from pipelines.runners import Runner, one_torch_thread, task_runner
 from pipelines.tracking import git_commit, use_tracking_store
@@ -282,73 +284,93 @@ def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def _record_job(plant: str, experiment: str, parent_run_id: str, job: dict[str, Any]) -> str:
+    """One (method, seed) as a nested run, with each iteration's models registered; its id."""
+    import mlflow
+
+    row = job["row"]
+    with tracked_run(
+        experiment_id=experiment, run_name=f"{plant}-{row['method']}-seed{row['seed']}",
+        nested=True, parent_run_id=parent_run_id, tags={"plant": plant, "method": row["method"]},
+    ) as child:  # fmt: skip
+        mlflow.log_params(job["config"] | {"method": row["method"]})
+        for c in job["curve"]:
+            scores = {k: float(c[k]) for k in ("predicted_cost", "experienced_cost") if k in c}
+            mlflow.log_metrics(scores, step=c["iteration"])
+        final = {
+            "success": float(row["success"]),
+            "interaction_seconds": row["interaction_seconds"],
+            "final_cost": row["final_cost"],
+        }
+        if row["rollouts_to_success"] is not None:
+            final["rollouts_to_success"] = float(row["rollouts_to_success"])
+        mlflow.log_metrics(final)
+        for k, (dynamics, policy, cost) in enumerate(job["hand_over"], start=1):
+            registered = register_iteration(
+                make_plant(plant), dynamics, policy, cost, child.info.run_id, k
+            )
+            mlflow.set_tags({f"registered.{n}.{k}": v for n, (v, _) in registered.items()})
+        return str(child.info.run_id)
+
+
 # one job at a time unless a caller picks another runner (:func:`run_benchmark`)
 @flow(name="bench-pilco-pid", task_runner=ThreadPoolTaskRunner(max_workers=1))
 def bench_pilco_pid(
     plant: str, seeds: list[int], out_json: str, store: str, methods: list[str],
-    max_iterations: int = 8,
+    max_iterations: int = 8, resume: bool = False,
 ) -> dict[str, Any]:  # fmt: skip
-    """Run every (method, seed), write ``out_json`` and ``<stem>-figures/``, track in MLflow."""
+    """Run every (method, seed), write ``out_json`` and ``<stem>-figures/``, track in MLflow.
+
+    Each finished (method, seed) is recorded (nested run, registered models) as it finishes
+    and kept in ``<stem>.partial.jsonl`` (:mod:`pipelines.partial`); ``resume`` skips the
+    ones an interrupted run of the same configuration finished.
+    """
     import mlflow
 
     out = Path(out_json)
+    config = {"plant": plant, "seeds": seeds, "methods": methods}
     experiment = use_tracking_store()
-    jobs = [
-        tune_job.submit(plant, method, seed, store, max_iterations)
-        for method in methods
-        for seed in seeds
-    ]
-    results = [job.result() for job in jobs]
-    rows = [r["row"] for r in results]
-    summary = summarize(rows)
-    result = {
-        "rows": rows,
-        "summary": summary,
-        "curves": [r["curve"] for r in results],
-        "config": {"plant": plant, "seeds": seeds, "methods": methods},
-    }
-    figure_dir = out.parent / f"{out.stem}-figures"
-    outputs = [s.name for s in make_plant(plant).outputs]
-    figures = {"cost.html": cost_figure(results)}
-    pilco = [r for r in results if r["row"]["method"] == "pilco-pid" and r["bands"]]
-    if pilco:
-        figures["prediction.html"] = band_figure(pilco[0], outputs)
-    for name, figure in figures.items():
-        write_html(figure, figure_dir / name)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    tmp.replace(out)
-    with mlflow.start_run(
-        experiment_id=experiment, run_name=f"bench-pilco-pid-{out.stem}"
-    ) as parent:
+    mark_stale_runs()
+    grid = [(method, seed) for method in methods for seed in seeds]
+    records: list[dict[str, Any]] = []
+    with resumable_run(
+        out, config | {"max_iterations": max_iterations}, ("method", "seed"), resume=resume,
+        experiment_id=experiment, run_name=f"bench-pilco-pid-{out.stem}",
+    ) as bench:  # fmt: skip
         mlflow.log_params({"plant": plant, "seeds": json.dumps(seeds), "git_commit": git_commit()})
-        for job in results:
-            row = job["row"]
-            with mlflow.start_run(
-                experiment_id=experiment, run_name=f"{plant}-{row['method']}-seed{row['seed']}",
-                nested=True, parent_run_id=parent.info.run_id,
-                tags={"plant": plant, "method": row["method"]},
-            ) as child:  # fmt: skip
-                mlflow.log_params(job["config"] | {"method": row["method"]})
-                for c in job["curve"]:
-                    scores = {
-                        k: float(c[k]) for k in ("predicted_cost", "experienced_cost") if k in c
-                    }
-                    mlflow.log_metrics(scores, step=c["iteration"])
-                final = {
-                    "success": float(row["success"]),
-                    "interaction_seconds": row["interaction_seconds"],
-                    "final_cost": row["final_cost"],
-                }
-                if row["rollouts_to_success"] is not None:
-                    final["rollouts_to_success"] = float(row["rollouts_to_success"])
-                mlflow.log_metrics(final)
-                for k, (dynamics, policy, cost) in enumerate(job["hand_over"], start=1):
-                    registered = register_iteration(
-                        make_plant(plant), dynamics, policy, cost, child.info.run_id, k
-                    )
-                    mlflow.set_tags({f"registered.{n}.{k}": v for n, (v, _) in registered.items()})
+        futures = {
+            key: tune_job.submit(plant, key[0], key[1], store, max_iterations)
+            for key in grid
+            if key not in bench.done
+        }
+        for key in grid:
+            if key in bench.done:
+                records.append(bench.done[key])
+                continue
+            job = futures[key].result()
+            run_id = _record_job(plant, experiment, bench.parent.info.run_id, job)
+            record = {k: v for k, v in job.items() if k != "hand_over"} | {"run_id": run_id}
+            bench.append(record)
+            records.append(record)
+        rows = [r["row"] | {"run_id": r["run_id"]} for r in records]
+        result = {
+            "rows": rows,
+            "summary": summarize(rows),
+            "curves": [r["curve"] for r in records],
+            "config": config,
+        }
+        figure_dir = out.parent / f"{out.stem}-figures"
+        outputs = [s.name for s in make_plant(plant).outputs]
+        figures = {"cost.html": cost_figure(records)}
+        pilco = [r for r in records if r["row"]["method"] == "pilco-pid" and r["bands"]]
+        if pilco:
+            figures["prediction.html"] = band_figure(pilco[0], outputs)
+        for name, figure in figures.items():
+            write_html(figure, figure_dir / name)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_name(out.name + ".tmp")
+        tmp.write_text(json.dumps(result, indent=2))
+        tmp.replace(out)
         mlflow.log_artifact(str(out))
         for name, figure in figures.items():  # plotly.js from its CDN inside MLflow's viewer
             mlflow.log_text(figure.to_html(include_plotlyjs="cdn"), f"figures/{name}")
@@ -358,8 +380,11 @@ def bench_pilco_pid(
 def run_benchmark(
     plant: str, seeds: list[int], out_json: str, store: str, methods: list[str],
     max_iterations: int = 8, *, runner: Runner = "sequential", workers: int = 2,
+    resume: bool = False,
 ) -> dict[str, Any]:  # fmt: skip
     """:func:`bench_pilco_pid` on the chosen task runner."""
     configured = bench_pilco_pid.with_options(task_runner=task_runner(runner, workers))
-    result: dict[str, Any] = configured(plant, seeds, out_json, store, methods, max_iterations)
+    result: dict[str, Any] = configured(
+        plant, seeds, out_json, store, methods, max_iterations, resume
+    )
     return result

@@ -23,8 +23,8 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from rich.progress import Progress
 
 from pipelines.figures import prediction_figure, write_html
-from pipelines.liveness import mark_stale_runs, tracked_run
-from pipelines.partial import Finished, PartialRows, partial_path, read_finished
+from pipelines.liveness import mark_stale_runs
+from pipelines.partial import resumable_run
 from pipelines.preflight import require_test_data
 from pipelines.runners import Runner, task_runner
 from pipelines.runs import record_training
@@ -109,10 +109,6 @@ def _write_atomic(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
-def _key(row: dict[str, Any]) -> tuple[str, str, int]:
-    return row["dataset"], row["model"], row["seed"]
-
-
 # one job at a time unless a caller picks another runner: torch's thread count is global
 @flow(name="bench-sysid", task_runner=ThreadPoolTaskRunner(max_workers=1))
 def bench_sysid(
@@ -153,20 +149,18 @@ def bench_sysid(
     digests = {d.name: stored_sha256(store, d.name) for d in loaded}
     config = {"datasets": datasets, "models": models, "seeds": seeds, "options": options or {}}
     identity = config | {"dataset_sha256": digests}  # what a resumed run must share
-    finished = read_finished(partial_path(out), identity) if resume else Finished(None)
-    done = {_key(r["row"]): r for r in finished.records}
     experiment_id = use_tracking_store()
     mark_stale_runs()
     commit = git_commit()
     figure_dir = out.parent / f"{out.stem}-figures"
     grid = [(d, m, s) for d in loaded for m in models for s in seeds]
-    resumed = {"resumed_from": finished.parent_run_id} if finished.parent_run_id else {}
     records: list[dict[str, Any]] = []
-    with tracked_run(
-        experiment_id=experiment_id, run_name=f"bench-{out.stem}", tags=resumed
-    ) as parent:
+    with resumable_run(
+        out, identity, ("dataset", "model", "seed"), resume=resume,
+        experiment_id=experiment_id, run_name=f"bench-{out.stem}",
+    ) as bench:  # fmt: skip
+        parent, done = bench.parent, bench.done
         mlflow.log_params({k: json.dumps(v) for k, v in config.items()} | {"git_commit": commit})
-        partial = PartialRows(partial_path(out), identity, parent.info.run_id, finished.records)
         futures = {
             (d.name, m, s): train_job.submit(d, m, s, (options or {}).get(m))
             for d, m, s in grid
@@ -198,7 +192,7 @@ def bench_sysid(
                     "registered_model": recorded.registered_model,
                     "registered_version": recorded.version,
                 }  # fmt: skip
-                partial.append(record)
+                bench.append(record)
                 records.append(record)
                 progress.update(bar, advance=1, description=f"{dataset.name} / {model} / {seed}")
         summary = summarize([BenchmarkRow(**r["row"]) for r in records])
@@ -213,7 +207,6 @@ def bench_sysid(
         mean_rmse = [s["rmse_mean"] for s in summary if s["rmse_mean"] is not None]
         if mean_rmse:
             mlflow.log_metric("mean_rmse", float(np.mean(mean_rmse)))
-        partial.remove()
     return result_json
 
 

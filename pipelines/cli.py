@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import sys
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -9,7 +11,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from pipelines.config import CATALOG, DEFAULT_STORE, RAW_DATA, apply_prefect_defaults
+from pipelines.config import CATALOG, DEFAULT_STORE, RAW_DATA, apply_prefect_defaults, debugging
 from sysid.data import DataError, list_datasets, load_catalog
 from sysid.data.raw import header
 from sysid.data.store import read_description
@@ -34,9 +36,30 @@ def _check_runner(runner: str) -> None:
         raise typer.BadParameter(f"unknown runner '{runner}' (known: sequential, dask)")
 
 
+@app.callback()
+def _options(
+    debug: Annotated[
+        bool, typer.Option("--debug", help="Show tracebacks and Prefect's run logs.")
+    ] = False,
+) -> None:
+    if debug:
+        os.environ["DEFT_DEBUG"] = "1"
+
+
 def _fail(error: Exception) -> None:
     errors.print(f"[bold red]error:[/] {escape(str(error))}", highlight=False, soft_wrap=True)
     raise typer.Exit(1)
+
+
+def _use_prefect() -> None:
+    """Prefect's defaults, and an API to run flows against (the local server if needed)."""
+    apply_prefect_defaults()
+    from pipelines.prefect_server import PrefectServerError, ensure_prefect_api
+
+    try:
+        ensure_prefect_api(lambda line: console.print(line, highlight=False))
+    except PrefectServerError as error:
+        _fail(error)
 
 
 def _split_list(text: str | None) -> list[str]:
@@ -53,6 +76,14 @@ def _csv_entry(
     test_fraction: float,
     history: int,
 ) -> dict[str, Any]:
+    if not dt > 0:
+        raise typer.BadParameter(f"must be positive seconds, got {dt}", param_hint="--dt")
+    if not 0 <= test_fraction < 1:
+        raise typer.BadParameter(
+            f"must be in [0, 1), got {test_fraction}", param_hint="--test-fraction"
+        )
+    if history < 1:
+        raise typer.BadParameter(f"must be at least 1, got {history}", param_hint="--history")
     unit_of = {}
     for item in units:
         column, sep, unit = item.partition("=")
@@ -87,7 +118,7 @@ def _csv_entry(
 
 def run_ingest(entries: dict[str, dict[str, Any]], store: Path, raw_root: Path = RAW_DATA) -> None:
     """Run the ingest flow and print its manifest; exit 1 when any dataset failed."""
-    apply_prefect_defaults()
+    _use_prefect()
     from pipelines.ingest import IngestFailed, ingest  # imports Prefect: keep `--help` fast
     from pipelines.tables import manifest_table
 
@@ -95,6 +126,9 @@ def run_ingest(entries: dict[str, dict[str, Any]], store: Path, raw_root: Path =
         with console.status(f"Ingesting {len(entries)} dataset(s) into {store}"):
             manifest = ingest(entries, str(store), str(raw_root))
     except IngestFailed as error:
+        failed = [row["error"] for row in error.manifest if row["status"] == "failed"]
+        if len(error.manifest) == 1:  # its error names the file and the problem
+            _fail(RuntimeError(failed[0]))
         console.print(manifest_table(error.manifest))
         _fail(error)
     except DataError as error:
@@ -253,6 +287,15 @@ def _check_tracking() -> None:
         _fail(error)
 
 
+ResumeOption = Annotated[
+    bool,
+    typer.Option(
+        help="Skip the jobs an interrupted run of the same configuration finished "
+        "(their rows are in <json stem>.partial.jsonl)."
+    ),
+]
+
+
 @bench_app.command("sysid")
 def bench_sysid(
     datasets: Annotated[
@@ -271,13 +314,7 @@ def bench_sysid(
         str | None, typer.Option(help="Scheduler of an existing Dask cluster (tcp://...).")
     ] = None,
     store: StoreOption = DEFAULT_STORE,
-    resume: Annotated[
-        bool,
-        typer.Option(
-            help="Skip the jobs an interrupted run of the same configuration finished "
-            "(its rows are in <json stem>.partial.jsonl)."
-        ),
-    ] = False,
+    resume: ResumeOption = False,
 ) -> None:
     """Train and free-simulate models over datasets and seeds; track them in MLflow, write
     JSON, markdown and HTML."""
@@ -294,7 +331,7 @@ def bench_sysid(
         require_test_data(store, names)
     except DataError as error:
         _fail(error)
-    apply_prefect_defaults()
+    _use_prefect()
     from pipelines.bench_sysid import markdown_table, run_benchmark
 
     try:
@@ -331,6 +368,7 @@ def bench_pilco_pid_command(
     runner: RunnerOption = "sequential",
     workers: WorkersOption = 2,
     store: StoreOption = DEFAULT_STORE,
+    resume: ResumeOption = False,
 ) -> None:
     """PILCO-PID and Bayesian optimization from zero gains per seed: rollouts and interaction
     time to success, final cost and gains; JSON, figures, MLflow runs."""
@@ -348,13 +386,16 @@ def bench_pilco_pid_command(
         raise typer.BadParameter(f"unknown methods {unknown} (known: pilco-pid, bayes-opt)")
     _check_runner(runner)
     _check_tracking()
-    apply_prefect_defaults()
+    _use_prefect()
     from pipelines.bench_pilco_pid import run_benchmark
 
-    result = run_benchmark(
-        plant, parse_seeds(seeds), str(json_path), str(store), method_list, iterations,
-        runner=runner, workers=workers,  # type: ignore[arg-type]
-    )  # fmt: skip
+    try:
+        result = run_benchmark(
+            plant, parse_seeds(seeds), str(json_path), str(store), method_list, iterations,
+            runner=runner, workers=workers, resume=resume,  # type: ignore[arg-type]
+        )  # fmt: skip
+    except DataError as error:  # a partial file of another configuration to resume
+        _fail(error)
     for entry in result["summary"]:
         console.print(
             f"{entry['method']}: {entry['successes']}/{entry['seeds']} seeds succeeded; rollouts "
@@ -387,7 +428,7 @@ def tune_pid_command(
     if plant not in PLANTS:
         raise typer.BadParameter(f"unknown plant '{plant}' (known: {', '.join(PLANTS)})")
     _check_tracking()
-    apply_prefect_defaults()
+    _use_prefect()
     from pipelines.tune_pid import tune_pid
 
     try:
@@ -439,6 +480,7 @@ def bench_ddopg_command(
     json_path: Annotated[Path, typer.Option("--json", help="Output JSON file.")] = Path(
         "bench/ddopg.json"
     ),
+    resume: ResumeOption = False,
 ) -> None:
     """DD-OPG against REINFORCE and SB3 PPO on the same step budget: steps to a return of 95
     on cartpole, final returns, learning curves; JSON, markdown, figures, MLflow runs."""
@@ -462,8 +504,13 @@ def bench_ddopg_command(
     if steps < 1:
         raise typer.BadParameter(f"--steps must be positive, got {steps}")
     _check_tracking()
-    apply_prefect_defaults()
-    result = bench_ddopg(env_list, algo_list, _ddopg_seeds(seeds), steps, str(json_path))
+    _use_prefect()
+    try:
+        result = bench_ddopg(
+            env_list, algo_list, _ddopg_seeds(seeds), steps, str(json_path), resume
+        )
+    except DataError as error:  # a partial file of another configuration to resume
+        _fail(error)
     for entry in result["summary"]:
         extra = (
             f", steps to 95: median {entry['steps_to_95_median']:.0f} "
@@ -494,7 +541,7 @@ def ddopg_command(
     """Train a DD-OPG policy (or resume a registered one with all its stored trajectories);
     registers it as <env>-ddopg (models:/<env>-ddopg@latest is the newest version)."""
     _check_tracking()
-    apply_prefect_defaults()
+    _use_prefect()
     from pipelines.train_ddopg import train_ddopg
 
     try:
@@ -579,6 +626,8 @@ def ui(
     # The store URI (a database's holds its password) goes in the environment, where `ps`
     # does not show it; mlflow hands it to its uvicorn workers the same way.
     env = os.environ | {"MLFLOW_BACKEND_STORE_URI": uri}
+    # its job runner (GenAI scorers, a Huey consumer per core) serves nothing of Deft's
+    env.setdefault("MLFLOW_SERVER_ENABLE_JOB_EXECUTION", "false")
     if (root := artifact_root(uri)) is not None:
         env["MLFLOW_DEFAULT_ARTIFACT_ROOT"] = root
     # One worker: uvicorn's supervisor kills workers still importing after 5 s on a busy
@@ -588,9 +637,10 @@ def ui(
         "--workers", "1",
     ]  # fmt: skip
     console.print(f"MLflow UI on http://127.0.0.1:{port} ({redacted(uri)}); Ctrl-C stops it")
+    server = subprocess.Popen(command, env=env)
     try:
-        raise typer.Exit(subprocess.call(command, env=env))
-    except KeyboardInterrupt:
+        raise typer.Exit(server.wait())
+    except KeyboardInterrupt:  # `main` stops the server and its workers, tree intact
         raise typer.Exit(0) from None
 
 
@@ -613,7 +663,15 @@ def serve(
     _check_tracking()
     if not watch.is_dir():
         _fail(DataError(watch, "watched folder does not exist (create it or pass --watch)"))
-    apply_prefect_defaults()
+    if not os.environ.get("PREFECT_API_URL"):
+        # the local server Deft starts runs no scheduler: schedules would never fire
+        _fail(
+            RuntimeError(
+                "deft serve needs a Prefect server with its scheduler: run "
+                "`prefect server start` and set PREFECT_API_URL to its /api"
+            )
+        )
+    _use_prefect()
     from pipelines.deployments import serve_deployments
 
     benchmark = {
@@ -647,7 +705,7 @@ def demo(
         _fail(error)
     run_ingest(entries, store)
     datasets_list(store)
-    apply_prefect_defaults()
+    _use_prefect()
     from pipelines.bench_sysid import markdown_table, run_benchmark
     from pipelines.registry import champions
     from pipelines.report import write_report
@@ -675,8 +733,31 @@ def demo(
 
 
 def main() -> None:
-    """Entry point of the ``deft`` script."""
-    app(prog_name="deft")
+    """Entry point of the ``deft`` script: Ctrl-C and SIGTERM stop it within seconds, no
+    process it started outlives it (:mod:`pipelines.processes`), and an unexpected error is
+    one line unless debugging (``--debug``, ``DEFT_DEBUG=1``)."""
+    from pipelines import processes
+
+    processes.install_signal_handlers()
+    processes.start_watcher()
+    code: int | str | None = 0
+    try:
+        app(prog_name="deft")  # exits with the command's status
+    except SystemExit as done:
+        code = done.code
+    except Exception as error:
+        if debugging() or "--debug" in sys.argv:
+            raise
+        errors.print(
+            f"[bold red]error:[/] {escape(type(error).__name__)}: {escape(str(error))} "
+            "(`deft --debug ...` shows the traceback)",
+            highlight=False, soft_wrap=True,
+        )  # fmt: skip
+        code = 1
+    if (signum := processes.interrupted()) is not None:
+        # a training job in a worker thread cannot be interrupted: do not wait for it
+        processes.hard_exit(128 + signum)
+    sys.exit(code)
 
 
 if __name__ == "__main__":

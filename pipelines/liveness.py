@@ -9,8 +9,11 @@ nothing: :func:`mark_stale_runs` then marks a run ``FAILED`` once its process is
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import socket
 import sys
+import traceback
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
@@ -44,19 +47,65 @@ def tracked_run(**start_run: Any) -> Iterator[ActiveRun]:
 
     tags = process_tags() | (start_run.pop("tags", None) or {})
     run = mlflow.start_run(tags=tags, **start_run)
-    status = "FINISHED"
+    status, interrupt = "FINISHED", None
     try:
         yield run
-    except (KeyboardInterrupt, SystemExit):
-        status = "KILLED"
+    except (KeyboardInterrupt, SystemExit) as stop:
+        status, interrupt = "KILLED", stop
         raise
     except BaseException:
         status = "FAILED"
         raise
     finally:
-        active = mlflow.active_run()
-        if active is not None and active.info.run_id == run.info.run_id:
+        _end(run.info.run_id, status, interrupt)
+
+
+def _end(run_id: str, status: str, interrupt: BaseException | None) -> None:
+    """End the run if it is still the active one; after an interrupt, never raise."""
+    import mlflow
+
+    if interrupt is not None:
+        _end_interrupted(run_id, status, interrupt)
+        return
+    active = mlflow.active_run()
+    if active is not None and active.info.run_id == run_id:
+        mlflow.end_run(status)
+
+
+def _end_interrupted(run_id: str, status: str, interrupt: BaseException) -> None:
+    """End the run and every child it left open: an interrupt inside a nested
+    ``start_run`` can leave the child on the stack, or created but never handed back."""
+    import mlflow
+
+    while (active := mlflow.active_run()) is not None:
+        ours = active.info.run_id == run_id
+        if not ours and active.data.tags.get("mlflow.parentRunId") != run_id:
+            break
+        with contextlib.suppress(Exception):  # pops the run even when the store fails
             mlflow.end_run(status)
+        if ours:
+            break
+    for attempt in range(2):
+        try:
+            client = mlflow.MlflowClient()
+            run = client.get_run(run_id)
+            query = f"tags.mlflow.parentRunId = '{run_id}' and attributes.status = 'RUNNING'"
+            for open_run in [run, *client.search_runs([run.info.experiment_id], query)]:
+                if open_run.info.status == "RUNNING":
+                    client.set_terminated(open_run.info.run_id, status)
+            return
+        except Exception as error:
+            if attempt:
+                print(
+                    f"could not mark MLflow run {run_id} {status} ({error}); once this "
+                    "process is gone the next benchmark or `deft models verify` marks it "
+                    "FAILED",
+                    file=sys.stderr,
+                )
+            # an interrupt inside a database call leaves its statement, referenced from
+            # the traceback's frames, holding the SQLite store's lock: free it, try again
+            traceback.clear_frames(interrupt.__traceback__)
+            gc.collect()
 
 
 def _process_gone(tags: dict[str, str]) -> bool:

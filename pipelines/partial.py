@@ -5,17 +5,27 @@ and the parent MLflow run), then one JSON line per finished row, appended and fs
 row counts once its newline is on disk: a torn last line (the process died while writing
 it) is ignored on reading. ``--resume`` reads the rows of a previous run with the same
 configuration and skips their jobs; the file goes once the final outputs are written.
+
+A resumed benchmark is a new parent MLflow run tagged ``resumed_from`` (the previous
+parent, left as it ended); the nested runs of the rows it resumed stay under that previous
+parent, and every row names its run (``run_id``).
 """
 
 from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+from pipelines.liveness import tracked_run
 from sysid.data import DataError
+
+if TYPE_CHECKING:
+    from mlflow import ActiveRun
 
 FORMAT = "deft-partial/1"
 
@@ -111,3 +121,51 @@ class PartialRows:
     def remove(self) -> None:
         """Delete the file: the final outputs hold every row."""
         self.path.unlink(missing_ok=True)
+
+
+@dataclass(frozen=True)
+class Resumable:
+    """A benchmark's parent run, the rows a previous run finished and where new ones go."""
+
+    parent: ActiveRun
+    done: dict[tuple[Any, ...], dict[str, Any]]
+    """Finished records by job key (the ``key`` fields of their ``row``)."""
+    rows: PartialRows
+
+    def append(self, record: dict[str, Any]) -> None:
+        """Keep a finished job's record (a JSON-able dict with its ``row``)."""
+        self.rows.append(record)
+
+
+@contextmanager
+def resumable_run(
+    out_json: str | Path,
+    config: dict[str, Any],
+    key: tuple[str, ...],
+    *,
+    resume: bool,
+    **start_run: Any,
+) -> Iterator[Resumable]:
+    """The benchmark's parent MLflow run (:func:`pipelines.liveness.tracked_run` with
+    ``start_run``) and its partial file, removed when the block ends without an error.
+
+    Args:
+        out_json: the benchmark's JSON path; the partial file goes beside it.
+        config: everything the rows depend on (dataset digests included); a resumed run
+            must have the same.
+        key: the ``row`` fields that name a job, e.g. ``("dataset", "model", "seed")``.
+        resume: take the finished rows of a previous run of ``config``.
+
+    Raises:
+        DataError: on resuming a partial file of another configuration (before any run).
+    """
+    path = partial_path(out_json)
+    finished = read_finished(path, config) if resume else Finished(None)
+    tags = dict(start_run.pop("tags", None) or {})
+    if finished.parent_run_id is not None:
+        tags["resumed_from"] = finished.parent_run_id
+    with tracked_run(tags=tags, **start_run) as parent:
+        rows = PartialRows(path, config, parent.info.run_id, finished.records)
+        done = {tuple(r["row"][k] for k in key): r for r in finished.records}
+        yield Resumable(parent, done, rows)
+        rows.remove()

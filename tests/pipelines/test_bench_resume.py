@@ -11,12 +11,17 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import pytest
 from mlflow.entities import Run
 from typer.testing import CliRunner
 
+from pipelines.bench_ddopg import bench_ddopg
+from pipelines.bench_pilco_pid import bench_pilco_pid
 from pipelines.bench_sysid import run_benchmark
 from pipelines.cli import app
 from pipelines.partial import partial_path
@@ -64,13 +69,35 @@ def _kill_after_first_row(args: list[str], partial: Path, timeout: float = 180.0
         child.wait()
 
 
-def _runs(name: str) -> list[Run]:
+@contextmanager
+def interrupt_when(condition: Callable[[], bool]) -> Iterator[None]:
+    """SIGINT this process (what Ctrl-C does) once ``condition()`` holds, polled meanwhile."""
+    done = threading.Event()
+
+    def watch() -> None:
+        while not done.is_set():
+            if condition():
+                os.kill(os.getpid(), signal.SIGINT)
+                return
+            time.sleep(0.02)
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    try:
+        yield
+    finally:
+        done.set()
+        watcher.join()
+
+
+def _runs(name: str, status: str | None = None) -> list[Run]:
     import mlflow
 
     return list(
         mlflow.MlflowClient().search_runs(
             [e.experiment_id for e in mlflow.MlflowClient().search_experiments()],
-            f"attributes.run_name = '{name}'",
+            f"attributes.run_name = '{name}'"
+            + (f" and attributes.status = '{status}'" if status else ""),
         )
     )
 
@@ -140,23 +167,8 @@ def test_an_interrupt_ends_the_runs_killed_and_keeps_the_finished_row(
     out = tmp_path / "bench.json"
     partial = partial_path(out)
 
-    done = threading.Event()
-
-    def interrupt_while_recording_the_second_row() -> None:
-        while not done.is_set():
-            if _runs("furnace-arx-seed2"):  # its nested run is open
-                os.kill(os.getpid(), signal.SIGINT)
-                return
-            time.sleep(0.02)
-
-    watcher = threading.Thread(target=interrupt_while_recording_the_second_row, daemon=True)
-    watcher.start()
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            run_benchmark(["furnace"], ["arx"], [1, 2, 3], out, store)
-    finally:
-        done.set()
-        watcher.join()
+    with interrupt_when(lambda: bool(_runs("furnace-arx-seed2"))), pytest.raises(KeyboardInterrupt):
+        run_benchmark(["furnace"], ["arx"], [1, 2, 3], out, store)  # seed 2's run is open
     header, finished = (json.loads(line) for line in _finished_lines(partial))
     parent = header["parent_run_id"]
     assert mlflow.get_run(parent).info.status == "KILLED"
@@ -169,3 +181,59 @@ def test_an_interrupt_ends_the_runs_killed_and_keeps_the_finished_row(
     # the row recorded when the interrupt came is KILLED, none is left RUNNING or FAILED
     assert children == {"furnace-arx-seed1": "FINISHED", "furnace-arx-seed2": "KILLED"}
     assert finished["row"]["seed"] == 1 and not out.exists()
+
+
+def _check_resumed(
+    rows: list[dict[str, Any]], finished: list[dict[str, Any]], header: dict[str, Any], run: str
+) -> None:
+    """The finished rows came back unchanged (timings too: not run again), the others are
+    new, each job has one finished run, and the new parent names the interrupted one."""
+    import mlflow
+
+    assert 1 <= len(finished) < len(rows)
+    for record in finished:
+        assert record["row"] | {"run_id": record["run_id"]} in rows
+    for row in rows:
+        assert len(_runs(run.format(**row), "FINISHED")) == 1
+    previous = header["parent_run_id"]
+    assert mlflow.get_run(previous).info.status == "KILLED"
+    (parent,) = mlflow.MlflowClient().search_runs(
+        [mlflow.get_run(previous).info.experiment_id], f"tags.resumed_from = '{previous}'"
+    )
+    assert parent.info.status == "FINISHED"
+
+
+def test_pilco_pid_resumes_the_seeds_an_interrupted_run_finished(
+    tmp_path: Path, own_tracking_store: str
+) -> None:
+    out, store = tmp_path / "pid.json", tmp_path / "store"
+    partial = partial_path(out)
+    args = ("double-integrator", [1, 2, 3], str(out), str(store), ["bayes-opt"], 2)
+    with (
+        interrupt_when(lambda: len(_finished_lines(partial)) >= 2),
+        pytest.raises(KeyboardInterrupt),
+    ):
+        bench_pilco_pid(*args)
+    header, *finished = (json.loads(line) for line in _finished_lines(partial))
+    result = bench_pilco_pid(*args, resume=True)
+    assert [r["seed"] for r in result["rows"]] == [1, 2, 3]
+    _check_resumed(result["rows"], finished, header, "double-integrator-{method}-seed{seed}")
+    assert len(result["curves"]) == 3 and not partial.exists()
+
+
+def test_ddopg_resumes_the_jobs_an_interrupted_run_finished(
+    tmp_path: Path, own_tracking_store: str
+) -> None:
+    out = tmp_path / "pg.json"
+    partial = partial_path(out)
+    args = (["cartpole"], ["reinforce"], [404, 931], 600, str(out))
+    with (
+        interrupt_when(lambda: len(_finished_lines(partial)) >= 2),
+        pytest.raises(KeyboardInterrupt),
+    ):
+        bench_ddopg(*args)
+    header, *finished = (json.loads(line) for line in _finished_lines(partial))
+    result = bench_ddopg(*args, resume=True)
+    assert [r["seed"] for r in result["rows"]] == [404, 931]
+    _check_resumed(result["rows"], finished, header, "{env}-{algo}-seed{seed}")
+    assert "| cartpole | reinforce | 2 |" in out.with_suffix(".md").read_text()
