@@ -4,8 +4,8 @@ started outlives it, not even after a ``kill -9``.
 - The first SIGINT or SIGTERM raises :class:`KeyboardInterrupt` in the main thread, so
   ``with`` blocks unwind (MLflow runs end as ``KILLED``, temporary files go). Whatever is
   still running :data:`GRACE_SECONDS` later (a training job in a worker thread cannot be
-  interrupted) is cut short: the registered hooks run, the child processes are stopped and
-  the process exits with ``128 + signal``. A second signal does the same at once.
+  interrupted) is cut short: the child processes are stopped and the process exits with
+  ``128 + signal``. A second signal does the same at once.
 - A watcher process (its own session, so a terminal's Ctrl-C does not reach it) records the
   process tree of the command every :data:`WATCH_SECONDS`; when the command dies, however it
   dies, it stops every process of that tree that is still there. Dask's worker processes and
@@ -23,33 +23,21 @@ import signal
 import subprocess
 import sys
 import threading
-from collections.abc import Callable
 from types import FrameType
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     import psutil
 
-GRACE_SECONDS = 3.0
+GRACE_SECONDS = 2.0
 WATCH_SECONDS = 0.2
 
-_hooks: list[Callable[[], None]] = []
 _interrupted: int | None = None
 
 
 def interrupted() -> int | None:
     """The signal that interrupted this process, if any."""
     return _interrupted
-
-
-def on_hard_exit(hook: Callable[[], None]) -> Callable[[], None]:
-    """Run ``hook`` (from another thread) before an interrupted process is cut short.
-
-    Returns:
-        A function that unregisters the hook.
-    """
-    _hooks.append(hook)
-    return lambda: _hooks.remove(hook) if hook in _hooks else None
 
 
 def _spared() -> set[int]:
@@ -73,7 +61,7 @@ def _stop(processes: list[psutil.Process], timeout: float) -> None:
             process.kill()
 
 
-def stop_children(timeout: float = 1.5) -> None:
+def stop_children(timeout: float = 1.0) -> None:
     """Stop every descendant of this process, the shared Prefect server aside."""
     import psutil
 
@@ -82,12 +70,9 @@ def stop_children(timeout: float = 1.5) -> None:
 
 
 def hard_exit(code: int) -> None:
-    """Run the hooks, stop the children and leave now, whatever threads are still running."""
+    """Stop the children and leave now, whatever threads are still running."""
     if _interrupted is not None:
         print(f"interrupted ({signal.Signals(_interrupted).name})", file=sys.stderr)
-    for hook in list(_hooks):
-        with contextlib.suppress(Exception):  # a failing hook must not keep the process alive
-            hook()
     stop_children()
     sys.stdout.flush()
     sys.stderr.flush()
