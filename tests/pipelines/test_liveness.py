@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import os
+import random
 import signal
 import socket
 import subprocess
 import sys
 import textwrap
+import threading
+from types import FrameType
 
 import pytest
 
@@ -58,6 +62,55 @@ def test_an_interrupt_ends_parent_and_nested_runs_killed(
     with tracked_run(experiment_id=experiment, run_name="fine") as run:
         pass
     assert _status(run.info.run_id) == "FINISHED"
+
+
+def test_an_interrupt_inside_a_store_call_still_ends_the_runs_killed(
+    own_tracking_store: str,
+) -> None:
+    """Ctrl-C lands in whatever runs, here mostly MLflow's SQLite calls: the interrupted
+    statement keeps the store locked (``end_run`` failed with 'database is locked' and hid
+    the interrupt), or a nested run is created but never handed back (left RUNNING)."""
+    import mlflow
+
+    experiment = use_tracking_store()
+    armed = False
+
+    def one_interrupt(signum: int, frame: FrameType | None) -> None:
+        nonlocal armed
+        if armed:  # once: a second one would land in the handling under test
+            armed = False
+            raise KeyboardInterrupt
+
+    def interrupt(stop: threading.Event) -> None:
+        nonlocal armed
+        stop.wait(random.uniform(0.05, 0.5))
+        while not stop.is_set():  # again only if Python lost it (raised in a __del__)
+            armed = True
+            os.kill(os.getpid(), signal.SIGINT)
+            stop.wait(2.0)
+
+    previous = signal.signal(signal.SIGINT, one_interrupt)
+    try:
+        for _ in range(3):
+            stop = threading.Event()
+            sender = threading.Thread(target=interrupt, args=(stop,), daemon=True)
+            try:
+                busy = tracked_run(experiment_id=experiment, run_name="busy")
+                with pytest.raises(KeyboardInterrupt), busy as parent:
+                    sender.start()
+                    for step in range(100_000):
+                        with tracked_run(experiment_id=experiment, nested=True):
+                            mlflow.log_param("step", step)
+            finally:
+                stop.set()
+                sender.join()
+            query = f"tags.mlflow.parentRunId = '{parent.info.run_id}'"
+            children = mlflow.MlflowClient().search_runs([experiment], query)
+            assert _status(parent.info.run_id) == "KILLED"
+            assert {c.info.status for c in children} <= {"FINISHED", "KILLED"}
+            assert mlflow.active_run() is None
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def test_runs_of_a_killed_process_are_marked_failed(
