@@ -18,6 +18,7 @@ is left running; it stops itself when idle.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import signal
 import subprocess
@@ -71,9 +72,12 @@ def stop_children(timeout: float = 1.0) -> None:
 
 def hard_exit(code: int) -> None:
     """Stop the children and leave now, whatever threads are still running."""
+    # what in-process machinery says about its children dying (Dask's nanny logs each
+    # killed worker with a traceback) is not news to someone who pressed Ctrl-C
+    logging.disable(logging.CRITICAL)
+    stop_children()
     if _interrupted is not None:
         print(f"interrupted ({signal.Signals(_interrupted).name})", file=sys.stderr)
-    stop_children()
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)
