@@ -36,6 +36,7 @@ from typing import IO, Any
 
 IDLE_SECONDS = 600.0
 POLL_SECONDS = 0.2
+START_LIMIT_SECONDS = 900.0  # 20-30 s idle here; minutes on a machine that is very busy
 
 # what Prefect's own temporary server sets: embedded-mode services, no UI
 SERVER_ENV = {"PREFECT_UI_ENABLED": "0", "PREFECT__SERVER_EPHEMERAL": "1"}
@@ -146,9 +147,11 @@ def _spawn() -> ServerState:
 
 
 def _wait_healthy(state: ServerState, progress: Callable[[str], None] | None) -> bool:
-    """Wait while the server process lives: a busy machine slows the start, it does not fail it."""
+    """Wait while the server process lives: a busy machine slows the start, it does not fail
+    it (only a server silent for :data:`START_LIMIT_SECONDS` does)."""
     said = False
-    while _alive(state):
+    deadline = time.monotonic() + START_LIMIT_SECONDS
+    while _alive(state) and time.monotonic() < deadline:
         if healthy(state.api_url):
             return True
         if progress is not None and not said:
@@ -182,8 +185,8 @@ def ensure_prefect_api(progress: Callable[[str], None] | None = None) -> str:
         log = _path("server.log")
         tail = log.read_text(errors="replace").strip().splitlines()[-3:] if log.exists() else []
         raise PrefectServerError(
-            f"the local Prefect server (pid {state.pid}, port {state.port}) exited before it "
-            f"answered; its log {log} ends: {' | '.join(tail) or '(empty)'}"
+            f"the local Prefect server (pid {state.pid}, port {state.port}) exited or stayed "
+            f"silent before it answered; its log {log} ends: {' | '.join(tail) or '(empty)'}"
         )
     os.environ["PREFECT_API_URL"] = state.api_url
     return state.api_url
