@@ -168,7 +168,7 @@ def ensure_prefect_api(progress: Callable[[str], None] | None = None) -> str:
         progress: called once with a line to show when a start has to be waited for.
 
     Raises:
-        PrefectServerError: when a started server exits before it answers.
+        PrefectServerError: when a started server exits, or stays silent, before it answers.
     """
     if url := os.environ.get("PREFECT_API_URL"):
         return url
