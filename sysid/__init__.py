@@ -11,4 +11,3 @@ Subpackages:
 Importing ``sysid`` or ``sysid.data`` loads neither torch nor Pyro, so the data layer and
 the command line's data commands start fast.
 """
-
