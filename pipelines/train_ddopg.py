@@ -21,6 +21,7 @@ import pandas as pd
 import torch
 from prefect import flow
 
+from pipelines.liveness import tracked_run
 from pipelines.policy_registry import column_signature
 from pipelines.registry import download_deft_artifact, log_deft_model, register
 from pipelines.tracking import git_commit, use_tracking_store
@@ -90,7 +91,7 @@ def train_ddopg(
         agent = Ddopg.fresh(environment, config or default_config(env), seed)
     start_steps, start_iterations = agent.total_steps, len(agent.buffer)
     experiment = use_tracking_store("deft-policies")
-    with mlflow.start_run(experiment_id=experiment, run_name=f"ddopg-{env}") as run:
+    with tracked_run(experiment_id=experiment, run_name=f"ddopg-{env}") as run:
         mlflow.log_params(
             {"env": env, "seed": seed, "steps": steps, "resume": resume or "",
              "horizon": horizon_of(env), "git_commit": git_commit()}

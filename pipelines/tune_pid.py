@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 from prefect import flow
 
+from pipelines.liveness import tracked_run
 from pipelines.policy_registry import register_iteration
 from pipelines.registry import download_deft_artifact
 from pipelines.tracking import git_commit, use_tracking_store
@@ -61,7 +62,7 @@ def tune_pid(
     )  # fmt: skip
     earlier = stored_rollouts(store, saved.layout["rollouts_dataset"])
     target = make_plant(plant, seed)
-    with mlflow.start_run(experiment_id=experiment, run_name=f"tune-pid-{plant}") as run:
+    with tracked_run(experiment_id=experiment, run_name=f"tune-pid-{plant}") as run:
         mlflow.log_params({"plant": plant, "model_uri": model_uri, "git_commit": git_commit(),
                            "earlier_rollouts": len(earlier)})  # fmt: skip
         result = run_pilco_pid(target, config, rollouts=earlier, model=saved.model)
