@@ -97,7 +97,8 @@ def _csv_entry(
     channels = {f"u.{c}": {"column": c, "unit": unit_of.get(c, "a.u.")} for c in inputs}
     channels |= {f"y.{c}": {"column": c, "unit": unit_of.get(c, "a.u.")} for c in outputs}
     if time is None:  # a column named t or time that is no channel is the time, checked
-        found = [c for c in ("t", "time") if c in header(path) and c not in inputs + outputs]
+        columns = header(path)
+        found = [c for c in ("t", "time") if c in columns and c not in inputs + outputs]
         if len(found) > 1:
             raise typer.BadParameter(
                 f"{path} has columns 't' and 'time': name the time column", param_hint="--time"
@@ -615,9 +616,7 @@ def ui(
     port: Annotated[int, typer.Option(help="Port on 127.0.0.1.")] = 5000,
 ) -> None:
     """The MLflow UI on the configured tracking store (embedded SQLite by default)."""
-    import os
     import subprocess
-    import sys
 
     from pipelines.tracking import artifact_root, redacted, tracking_uri
 
@@ -694,7 +693,6 @@ def demo(
     """The main job on embedded defaults: ingest the catalog, train every model family on
     two datasets with a small budget, register them in MLflow and write a report."""
     import subprocess
-    import sys
 
     from sysid.models import MODEL_NAMES
 
@@ -746,7 +744,7 @@ def main() -> None:
     except SystemExit as done:
         code = done.code
     except Exception as error:
-        if debugging() or "--debug" in sys.argv:
+        if debugging():  # `--debug` has set it
             raise
         errors.print(
             f"[bold red]error:[/] {escape(type(error).__name__)}: {escape(str(error))} "
