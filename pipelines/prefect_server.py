@@ -196,16 +196,13 @@ def stop_server(timeout: float = 10.0) -> ServerState | None:
     """Stop the recorded local server (SIGTERM, then SIGKILL); the state it had, or ``None``."""
     import psutil
 
+    from pipelines.processes import stop_processes  # it imports this module
+
     state = read_state()
-    if state is None or not _alive(state):
-        _path("server.json").unlink(missing_ok=True)
-        return None
-    process = psutil.Process(state.pid)
-    process.terminate()
-    try:
-        process.wait(timeout)
-    except psutil.TimeoutExpired:
-        process.kill()
+    if state is not None and _alive(state):
+        stop_processes([psutil.Process(state.pid)], timeout)
+    else:
+        state = None
     _path("server.json").unlink(missing_ok=True)
     return state
 

@@ -49,7 +49,7 @@ def _spared() -> set[int]:
     return ({state.pid} if state is not None else set()) | set(_watcher_pids)
 
 
-def _stop(processes: list[psutil.Process], timeout: float) -> None:
+def stop_processes(processes: list[psutil.Process], timeout: float) -> None:
     """SIGTERM, then SIGKILL for what is still there after ``timeout`` seconds."""
     import psutil
 
@@ -67,7 +67,8 @@ def stop_children(timeout: float = 1.0) -> None:
     import psutil
 
     spared = _spared()
-    _stop([c for c in psutil.Process().children(recursive=True) if c.pid not in spared], timeout)
+    children = psutil.Process().children(recursive=True)
+    stop_processes([c for c in children if c.pid not in spared], timeout)
 
 
 def hard_exit(code: int) -> None:
@@ -145,7 +146,7 @@ def _watch(parent_pid: int) -> None:
             break
     spared = _spared()
     # psutil checks each process' start time, so a recycled pid is never signalled
-    _stop([p for p in seen.values() if p.pid not in spared and p.is_running()], 2.0)
+    stop_processes([p for p in seen.values() if p.pid not in spared and p.is_running()], 2.0)
 
 
 if __name__ == "__main__":
