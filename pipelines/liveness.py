@@ -77,6 +77,11 @@ def _end_interrupted(run_id: str, status: str, interrupt: BaseException) -> None
     ``start_run`` can leave the child on the stack, or created but never handed back."""
     import mlflow
 
+    # an interrupt inside a database call leaves its statement, referenced from the frames
+    # of the traceback (and of the exceptions it interrupted), holding the SQLite store's
+    # lock: free it before the store is asked to end anything (else each call waits out
+    # SQLite's 20 s busy timeout)
+    _release_frames(interrupt)
     while (active := mlflow.active_run()) is not None:
         ours = active.info.run_id == run_id
         if not ours and active.data.tags.get("mlflow.parentRunId") != run_id:
@@ -102,10 +107,18 @@ def _end_interrupted(run_id: str, status: str, interrupt: BaseException) -> None
                     "FAILED",
                     file=sys.stderr,
                 )
-            # an interrupt inside a database call leaves its statement, referenced from
-            # the traceback's frames, holding the SQLite store's lock: free it, try again
-            traceback.clear_frames(interrupt.__traceback__)
-            gc.collect()
+            _release_frames(interrupt)
+
+
+def _release_frames(interrupt: BaseException) -> None:
+    """Clear the locals of every frame the interrupt (and its chained exceptions) holds."""
+    seen: set[int] = set()
+    error: BaseException | None = interrupt
+    while error is not None and id(error) not in seen:
+        seen.add(id(error))
+        traceback.clear_frames(error.__traceback__)
+        error = error.__cause__ or error.__context__
+    gc.collect()
 
 
 def _process_gone(tags: dict[str, str]) -> bool:
