@@ -755,7 +755,7 @@ def main() -> None:
     if (signum := processes.interrupted()) is not None:
         # a training job in a worker thread cannot be interrupted: do not wait for it
         processes.hard_exit(128 + signum)
-    sys.exit(code)
+    processes.finish(code)
 
 
 if __name__ == "__main__":

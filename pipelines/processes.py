@@ -17,6 +17,7 @@ is left running; it stops itself when idle.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import logging
 import os
@@ -25,7 +26,7 @@ import subprocess
 import sys
 import threading
 from types import FrameType
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NoReturn
 
 if TYPE_CHECKING:
     import psutil
@@ -69,6 +70,23 @@ def stop_children(timeout: float = 1.0) -> None:
     spared = _spared()
     children = psutil.Process().children(recursive=True)
     stop_processes([c for c in children if c.pid not in spared], timeout)
+
+
+def finish(code: int | str | None) -> NoReturn:
+    """Exit as the interpreter does, less its teardown of every module (0.5-0.8 s once
+    Prefect and pandas are loaded): non-daemon threads are joined and the ``atexit``
+    handlers (Prefect's log and event drains, logging's flush) run first."""
+    if isinstance(code, str):  # sys.exit("message")
+        print(code, file=sys.stderr)
+        code = 1
+    main = threading.main_thread()
+    for thread in threading.enumerate():
+        if thread is not main and not thread.daemon:
+            thread.join()
+    atexit._run_exitfuncs()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code or 0)
 
 
 def hard_exit(code: int) -> None:

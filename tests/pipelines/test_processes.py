@@ -52,6 +52,29 @@ def _wait_for(condition: Callable[[], bool], seconds: float, what: str) -> None:
         time.sleep(0.2)
 
 
+FINISH = """
+import atexit, sys, threading, time
+from pipelines.processes import finish
+atexit.register(print, "atexit handler ran", flush=True)
+threading.Thread(target=lambda: (time.sleep(0.5), print("worker thread done"))).start()
+open("out.txt", "w").write("written")
+finish(sys.argv[1] if sys.argv[1] == "message" else int(sys.argv[1]))
+"""
+
+
+@pytest.mark.parametrize(("code", "status"), [("0", 0), ("3", 3), ("message", 1)])
+def test_finish_exits_as_the_interpreter_does(tmp_path: Path, code: str, status: int) -> None:
+    """``deft`` skips the interpreter's teardown, not what a normal exit does first."""
+    done = subprocess.run(
+        [sys.executable, "-c", FINISH, code], cwd=tmp_path, capture_output=True, text=True,
+        env=os.environ | {"PYTHONPATH": str(Path(__file__).parents[2])},
+    )  # fmt: skip
+    assert done.returncode == status, done.stderr
+    assert done.stdout.splitlines() == ["worker thread done", "atexit handler ran"]
+    assert done.stderr == ("message\n" if code == "message" else "")
+    assert (tmp_path / "out.txt").read_text() == "written"
+
+
 def test_a_rejected_input_is_one_line_without_a_traceback(tmp_path: Path) -> None:
     """The CSV reaches the ingest flow (Prefect logs the failed task run to its API only)."""
     bad = tmp_path / "bad.csv"
