@@ -52,6 +52,7 @@ from sysid.evaluate import pooled_rmse
 from sysid.gp.kernels import Linear, SquaredExponential
 from sysid.gp.linalg import jitter_cholesky
 from sysid.gp.sparse import Callback
+from sysid.se_rollout import se_rollout
 from sysid.simulate import Predictive, Recording
 
 TransitionKernel = SquaredExponential | Linear
@@ -139,6 +140,32 @@ class TransitionModel(PyroModule):
 
     def rollout(self, x1: Tensor, z: Tensor, eps: Tensor, u: Tensor, chol: Tensor) -> Tensor:
         """Latent trajectories, deterministic given the initial state, ``z`` and the noise.
+
+        With the SE kernel one autograd function (:mod:`sysid.se_rollout`, 3-4x faster to
+        train through); otherwise :meth:`rollout_autograd`. Same arguments and result.
+        """
+        if not isinstance(self.kernel, SquaredExponential):
+            return self.rollout_autograd(x1, z, eps, u, chol)
+        samples, batch, dx = x1.shape
+        alpha = torch.cholesky_solve(z.unsqueeze(-1), chol).squeeze(-1)  # K^-1 z, (S,1,Dx,P)
+        eye = torch.eye(chol.shape[-1], dtype=chol.dtype, device=chol.device)
+        states = se_rollout(
+            x1.permute(2, 0, 1).reshape(dx, samples * batch),
+            u.transpose(0, 1).repeat(1, samples, 1),  # (T, S B, Du), sample-major like x
+            eps.permute(2, 3, 0, 1).reshape(eps.shape[2], dx, samples * batch),
+            self.kernel.lengthscale,
+            self.kernel.variance,
+            self.inducing,
+            alpha[:, 0].transpose(0, 1),
+            torch.cholesky_solve(eye.expand_as(chol), chol),
+            self.process_noise,
+        )  # (T, Dx, S B)
+        return states.view(-1, dx, samples, batch).permute(2, 3, 0, 1)
+
+    def rollout_autograd(
+        self, x1: Tensor, z: Tensor, eps: Tensor, u: Tensor, chol: Tensor
+    ) -> Tensor:
+        """:meth:`rollout` step by step under autograd, for any kernel.
 
         Args:
             x1: initial states, shape ``(S, B, Dx)``.
