@@ -89,6 +89,8 @@ class TransitionModel(PyroModule):
         kernel: ``"se"`` (SE-ARD, Table 5's initialization) or ``"linear"``.
         generator: seeds the inducing inputs.
         jitter: relative jitter always on ``K_d`` (escalated if the factorization fails).
+        rollout_dtype: the SE rollout's arithmetic (``K_d``, its factor and the ELBO stay
+            float64).
     """
 
     inducing: Tensor
@@ -105,9 +107,11 @@ class TransitionModel(PyroModule):
         kernel: Literal["se", "linear"] = "se",
         generator: torch.Generator | None = None,
         jitter: float = 1e-6,
+        rollout_dtype: torch.dtype = torch.float64,
     ) -> None:
         super().__init__()
         self.latent_dim, self.output_dim, self.jitter = dims.latent, dims.output, jitter
+        self.rollout_dtype = rollout_dtype
         latent_dim, dim = dims.latent, dims.latent + dims.input
         shape = (latent_dim, dims.inducing, dim)
         zeta = 4 * torch.rand(shape, generator=generator, dtype=torch.float64) - 2  # U(-2, 2)
@@ -149,7 +153,7 @@ class TransitionModel(PyroModule):
         samples, batch, dx = x1.shape
         alpha = torch.cholesky_solve(z.unsqueeze(-1), chol).squeeze(-1)  # K^-1 z, (S,1,Dx,P)
         eye = torch.eye(chol.shape[-1], dtype=chol.dtype, device=chol.device)
-        states = se_rollout(
+        arguments = (
             x1.permute(2, 0, 1).reshape(dx, samples * batch),
             u.transpose(0, 1).repeat(1, samples, 1),  # (T, S B, Du), sample-major like x
             eps.permute(2, 3, 0, 1).reshape(eps.shape[2], dx, samples * batch),
@@ -159,8 +163,9 @@ class TransitionModel(PyroModule):
             alpha[:, 0].transpose(0, 1),
             torch.cholesky_solve(eye.expand_as(chol), chol),
             self.process_noise,
-        )  # (T, Dx, S B)
-        return states.view(-1, dx, samples, batch).permute(2, 3, 0, 1)
+        )
+        states = se_rollout(*(a.to(self.rollout_dtype) for a in arguments))  # (T, Dx, S B)
+        return states.to(x1.dtype).view(-1, dx, samples, batch).permute(2, 3, 0, 1)
 
     def rollout_autograd(
         self, x1: Tensor, z: Tensor, eps: Tensor, u: Tensor, chol: Tensor
@@ -383,6 +388,8 @@ class PRSSM:
             through time occasionally spikes; unclipped, ballbeam diverged at lr 0.03).
         predict_samples: ``S`` trajectories for predictions.
         kernel: ``"se"`` or ``"linear"``.
+        rollout_dtype: arithmetic of the SE rollout, ``"float32"`` or ``"float64"`` (the GP
+            algebra outside it stays float64).
         seed: seeds initialization, minibatches and sampling.
         monitor_every: steps between the free-simulation RMSEs reported to a callback.
         average_fraction: the returned parameters are the mean of the Adam iterates over
@@ -409,6 +416,7 @@ class PRSSM:
         max_grad_norm: float = 1.0,
         predict_samples: int = 100,
         kernel: Literal["se", "linear"] = "se",
+        rollout_dtype: Literal["float64", "float32"] = "float64",
         seed: int = 0,
         monitor_every: int = 100,
         average_fraction: float = 1 / 3,
@@ -421,6 +429,7 @@ class PRSSM:
         self.num_steps, self.lr, self.predict_samples = num_steps, lr, predict_samples
         self.kl_weight, self.max_grad_norm, self.lr_final = kl_weight, max_grad_norm, lr_final
         self.kernel, self.seed, self.monitor_every = kernel, seed, monitor_every
+        self.rollout_dtype = rollout_dtype
         if not 0.0 <= average_fraction <= 1.0:
             raise ValueError(f"average_fraction {average_fraction} is not in [0, 1]")
         self.average_fraction = average_fraction
@@ -446,7 +455,10 @@ class PRSSM:
             )
         generator = torch.Generator().manual_seed(self.seed)
         dims = Dimensions(latent_dim, input_dim, output_dim, self.num_inducing)
-        self.model = TransitionModel(dims, kernel=self.kernel, generator=generator)
+        rollout_dtype = getattr(torch, self.rollout_dtype)
+        self.model = TransitionModel(
+            dims, kernel=self.kernel, generator=generator, rollout_dtype=rollout_dtype
+        )
         self.guide = VariationalPosterior(dims, self.window, generator=generator)
 
     def state_tensors(self) -> dict[str, Tensor]:
