@@ -351,6 +351,46 @@ def bench_sysid(
     )
 
 
+@bench_app.command("speed")
+def bench_speed_command(
+    json_path: Annotated[Path, typer.Option("--json", help="Output JSON file.")] = Path(
+        "bench/speed.json"
+    ),
+    repeats: Annotated[int, typer.Option(help="Timed repeats per case (after a warm-up).")] = 5,
+    only: Annotated[str | None, typer.Option(help="Comma-separated subset of the cases.")] = None,
+    store: StoreOption = DEFAULT_STORE,
+    device: Annotated[str, typer.Option(help="cpu (the models run on no other yet).")] = "cpu",
+) -> None:
+    """Seconds per 1000 training steps or calls of PR-SSM, MSGP, GP-NARX, moment matching and
+    PILCO-PID on one and on all torch threads; JSON, HTML figure, an MLflow run."""
+    from pipelines.bench_speed import DATASET, NAMES, NEEDS_DATASET, bench_speed, speed_table
+
+    names = _split_list(only) or list(NAMES)
+    if unknown := [n for n in names if n not in NAMES]:
+        raise typer.BadParameter(f"unknown cases {unknown} (known: {', '.join(NAMES)})")
+    if repeats < 1:
+        raise typer.BadParameter(f"--repeats must be positive, got {repeats}")
+    if device == "cuda":
+        import torch
+
+        seen = "" if torch.cuda.is_available() else "; torch sees no CUDA device either"
+        _fail(RuntimeError(f"--device cuda: the models do not run on a device yet{seen}"))
+    if device != "cpu":
+        raise typer.BadParameter(f"unknown device '{device}' (known: cpu)")
+    _check_tracking()
+    if set(names) & set(NEEDS_DATASET):
+        try:
+            _ensure_datasets([DATASET], store)
+        except DataError as error:
+            _fail(error)
+    result = bench_speed(names, repeats, store, json_path)
+    console.print(speed_table(result["rows"]))
+    console.print(
+        f"wrote {json_path} and {json_path.with_suffix('.html')}; MLflow run {result['run_id']}",
+        soft_wrap=True, highlight=False,
+    )  # fmt: skip
+
+
 @bench_app.command("pilco-pid")
 def bench_pilco_pid_command(
     plant: Annotated[

@@ -48,11 +48,12 @@ def prediction_figure(
     return figure
 
 
-def write_html(figure: go.Figure, path: Path) -> Path:
-    """Write an HTML file that loads plotly.min.js from its own folder (no network needed)."""
+def write_html(figure: go.Figure, path: Path, *, embed: bool = False) -> Path:
+    """Write an HTML file that loads plotly.min.js from its own folder (no network needed),
+    or with ``embed`` holds it (one self-contained file of ~5 MB, for an MLflow artifact)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".html.tmp")
-    figure.write_html(tmp, include_plotlyjs="directory", full_html=True)
+    figure.write_html(tmp, include_plotlyjs=True if embed else "directory", full_html=True)
     tmp.replace(path)
     return path
 
