@@ -1,13 +1,14 @@
 r"""PR-SSM's latent rollout with SE-ARD transitions as one autograd function.
 
-Autograd records some 60 small operations per time step of the rollout, and a training
-step backpropagates through every one of them. Here the forward pass is a plain loop of
-about 20 operations per time step that keeps what the backward pass needs, and the backward
-pass is the adjoint recursion written out in about 10 per time step; the gradients of the
-time-invariant quantities (``K^{-1} z``, ``K^{-1}``, the kernel's weights) are summed over
-all time steps in a few large products after the loop. It computes what the autograd graph
-of :meth:`sysid.prssm.TransitionModel.rollout_autograd` computes (checked to 1e-10
-relative at float64 in ``tests/sysid/test_se_rollout.py``).
+Under autograd a training step records and replays some 60 small operations per time step
+of the rollout. Here the forward pass is a plain loop of about 20 operations per time step
+that keeps what the backward pass needs (``k``, ``k K^{-1}``, ``eps / 2 sd``), and the
+backward pass is the adjoint recursion written out in about 15, accumulating the gradients
+of the time-invariant quantities (``K^{-1} z``, ``K^{-1}``, the kernel's weights) as it
+goes. It computes what the autograd graph of
+:meth:`sysid.prssm.TransitionModel.rollout_autograd` computes (checked to 1e-10 relative
+at float64 in ``tests/sysid/test_se_rollout.py``); measured, a training step at the
+reference configuration takes about half the time (README, Measured: speed).
 
 The SE kernel is linear in the features ``F = [f, f^2]`` of ``f = [x_t, u_t]``: with
 ``lambda_d = 1 / l_d^2``,
