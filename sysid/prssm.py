@@ -145,14 +145,14 @@ class TransitionModel(PyroModule):
     def rollout(self, x1: Tensor, z: Tensor, eps: Tensor, u: Tensor, chol: Tensor) -> Tensor:
         """Latent trajectories, deterministic given the initial state, ``z`` and the noise.
 
-        With the SE kernel one autograd function (:mod:`sysid.se_rollout`, 3-4x faster to
-        train through); otherwise :meth:`rollout_autograd`. Same arguments and result.
+        With the SE kernel one autograd function (:mod:`sysid.se_rollout`: a training step
+        in about half the time, README "Measured: speed"); otherwise :meth:`rollout_autograd`.
+        Same arguments and result.
         """
         if not isinstance(self.kernel, SquaredExponential):
             return self.rollout_autograd(x1, z, eps, u, chol)
         samples, batch, dx = x1.shape
-        alpha = torch.cholesky_solve(z.unsqueeze(-1), chol).squeeze(-1)  # K^-1 z, (S,1,Dx,P)
-        eye = torch.eye(chol.shape[-1], dtype=chol.dtype, device=chol.device)
+        alpha, precision = _inverse_products(z, chol)
         arguments = (
             x1.permute(2, 0, 1).reshape(dx, samples * batch),
             u.transpose(0, 1).repeat(1, samples, 1),  # (T, S B, Du), sample-major like x
@@ -161,7 +161,7 @@ class TransitionModel(PyroModule):
             self.kernel.variance,
             self.inducing,
             alpha[:, 0].transpose(0, 1),
-            torch.cholesky_solve(eye.expand_as(chol), chol),
+            precision,
             self.process_noise,
         )
         states = se_rollout(*(a.to(self.rollout_dtype) for a in arguments))  # (T, Dx, S B)
@@ -184,10 +184,8 @@ class TransitionModel(PyroModule):
         """
         # Dimension-major layout: one (S B, D) x (D, P) product per latent dimension.
         samples, batch, dx = x1.shape
-        alpha = torch.cholesky_solve(z.unsqueeze(-1), chol).squeeze(-1)  # K^-1 z, (S,1,Dx,P)
+        alpha, precision = _inverse_products(z, chol)
         alpha = alpha.permute(2, 0, 1, 3)  # (Dx, S, 1, P)
-        eye = torch.eye(chol.shape[-1], dtype=chol.dtype)
-        precision = torch.cholesky_solve(eye.expand_as(chol), chol)  # (Dx, P, P)
         noise = eps.permute(3, 0, 1, 2).reshape(dx, samples * batch, -1)  # (Dx, S B, T-1)
         x = x1.permute(2, 0, 1).reshape(dx, samples * batch)
         cross = self.kernel.cross_to(self.inducing)
@@ -233,6 +231,14 @@ class TransitionModel(PyroModule):
                 likelihood = observed.to_event(2)  # type: ignore[no-untyped-call]
                 pyro.sample("y", likelihood, obs=y)
         return x
+
+
+def _inverse_products(z: Tensor, chol: Tensor) -> tuple[Tensor, Tensor]:
+    """``K^-1 z`` of shape ``(S, 1, Dx, P)`` and ``K^-1`` of shape ``(Dx, P, P)`` from the
+    factor ``chol`` of ``K``."""
+    alpha = torch.cholesky_solve(z.unsqueeze(-1), chol).squeeze(-1)
+    eye = torch.eye(chol.shape[-1], dtype=chol.dtype, device=chol.device)
+    return alpha, torch.cholesky_solve(eye.expand_as(chol), chol)
 
 
 def _standard_normal(*shape: int) -> dist.Independent:
