@@ -30,7 +30,7 @@ from torch import Tensor
 
 from policies.cost import expected_saturating_cost, squash_moments
 from policies.pid import PIDStructure
-from sysid.gp import GPPosterior, moment_match
+from sysid.gp import GPPosterior, MomentMatcher
 
 
 @dataclass(frozen=True)
@@ -141,6 +141,7 @@ def predict(
     )
     cost_weight = torch.block_diag(setup.error_weight, setup.command_weight)  # type: ignore[no-untyped-call]
     y_means, y_vars, u_means, u_vars, costs = [mean[:dy]], [cov.diagonal()[:dy]], [], [], []
+    matcher = MomentMatcher(setup.posterior)
     for t in range(goal.shape[0]):
         g = goal[t]
         # PID inputs (e, I, D) = A s + a (eqs. 35-37)
@@ -156,7 +157,7 @@ def predict(
         joint_mean = torch.cat([mean, u_mean])
         joint_cov = torch.cat([torch.cat([cov, su], 1), torch.cat([su.T, u_cov], 1)])
         r_mean, r_cov = regressor @ joint_mean, regressor @ joint_cov @ regressor.T
-        mm = moment_match(setup.posterior, r_mean[None], (r_cov + r_cov.T)[None] / 2)
+        mm = matcher(r_mean[None], (r_cov + r_cov.T)[None] / 2)
         cross = joint_cov @ regressor.T @ mm.input_gain[0]  # Cov((s, u), delta)
         # y_{t+1} = y_t + W r + b + f(r) + noise: y_t is the linear map of the joint
         y_t = torch.zeros(dy, n + du, dtype=f64)

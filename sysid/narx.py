@@ -24,7 +24,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from sysid.gp import GPPosterior, SparseGP, moment_match
+from sysid.gp import GPPosterior, MomentMatcher, SparseGP
 from sysid.gp.sparse import Callback
 from sysid.simulate import Predictive, Recording, free_simulation, regressors
 
@@ -40,8 +40,10 @@ def stack_regressors(
 def gp_step(posterior: GPPosterior) -> Callable[[Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]:
     """One-step moments of a GP for :func:`sysid.simulate.free_simulation`."""
 
+    matcher = MomentMatcher(posterior)
+
     def step(mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        mm = moment_match(posterior, mean, cov)
+        mm = matcher(mean, cov)
         return mm.mean, mm.cov, mm.input_cov
 
     return step

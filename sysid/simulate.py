@@ -134,45 +134,34 @@ def free_simulation(
     cov = torch.zeros(ny + nu, ny + nu, dtype=dtype)
     cov[:ny, :ny] = torch.diag(init_var.repeat(history_y))
     means, variances = [y_init], [init_var.expand(lag, dy)]
-    keep_y = list(range(ny - dy))  # outputs that stay in the window
-    keep_u = list(range(ny, ny + nu - du))
+    dw = du if history_u > 0 else 0  # inputs that enter the regressors
+    # each step extends the window w by x_t (and u_t): the next window, newest first, picks
+    # from e = [w, x_t, u_t] with one gather, of the means and of the joint covariance
+    ext = ny + nu + dy + dw
+    picked = (
+        list(range(ny + nu, ny + nu + dy))
+        + list(range(ny - dy))
+        + list(range(ny + nu + dy, ext))
+        + list(range(ny, ny + nu - du))
+    )
+    pick = torch.tensor(picked)
+    pick_cov = (pick[:, None] * ext + pick[None, :]).reshape(-1)
+    feedback = torch.diag(feedback_noise)
+    blind = torch.zeros_like(cov)[None]
     for t in range(lag, steps):
-        f_mean, f_cov, f_cross = step(mean[None], (cov if propagate_uncertainty else 0 * cov)[None])
-        x_cov = f_cov[0] + torch.diag(feedback_noise)  # the new output state
-        x_cross = f_cross[0]  # (D, Dy): window with the new output
+        f_mean, f_cov, f_cross = step(mean[None], cov[None] if propagate_uncertainty else blind)
+        x_mean, x_cov, x_cross = f_mean[0], f_cov[0] + feedback, f_cross[0]  # x_cross: (D, Dy)
         means.append(f_mean)
         variances.append((x_cov.diagonal() + output_noise)[None])
-        if policy is None:
-            u_mean = u[t]
-            u_cov = torch.zeros(du, du, dtype=dtype)
-            u_cross_x = torch.zeros(dy, du, dtype=dtype)  # cov(x_t, u_t)
-            u_cross_w = torch.zeros(ny + nu, du, dtype=dtype)  # cov(window, u_t)
+        joint = torch.cat([torch.cat([cov, x_cross], 1), torch.cat([x_cross.T, x_cov], 1)])
+        if policy is None or dw == 0:
+            u_mean = u[t, :dw]
+            joint = torch.nn.functional.pad(joint, (0, dw, 0, dw))  # known inputs
         else:
-            y_cov = x_cov + torch.diag(output_noise)
-            u_mean, u_cov, io = policy(f_mean[0], y_cov)
-            u_cross_x = x_cov @ io
-            u_cross_w = x_cross @ io
-        if history_u == 0:  # inputs do not enter the regressors
-            u_mean, u_cov = u_mean[:0], u_cov[:0, :0]
-            u_cross_x, u_cross_w = u_cross_x[:, :0], u_cross_w[:, :0]
-        dw = u_mean.shape[0]
-        # new window [x_t, kept outputs, u_t, kept inputs] and its joint covariance
-        old = keep_y + keep_u
-        block_old = cov[old][:, old]
-        cross_old = torch.cat([x_cross[old], u_cross_w[old]], dim=1)  # (kept, Dy + Du)
-        new = torch.cat(
-            [torch.cat([x_cov, u_cross_x], dim=1), torch.cat([u_cross_x.T, u_cov], dim=1)]
-        )
-        full = torch.cat(
-            [torch.cat([new, cross_old.T], dim=1), torch.cat([cross_old, block_old], dim=1)]
-        )
-        # reorder [x_t, u_t, kept y, kept u] -> [x_t, kept y, u_t, kept u]
-        order = (
-            list(range(dy))
-            + list(range(dy + dw, dy + dw + len(keep_y)))
-            + list(range(dy, dy + dw))
-            + list(range(dy + dw + len(keep_y), full.shape[0]))
-        )
-        cov = full[order][:, order]
-        mean = torch.cat([f_mean[0], mean[keep_y], u_mean, mean[keep_u]])
+            u_mean, u_cov, io = policy(x_mean, x_cov + torch.diag(output_noise))
+            # u depends on the window only through y_t = x_t + noise
+            u_cross = torch.cat([x_cross, x_cov]) @ io  # Cov([w, x_t], u_t)
+            joint = torch.cat([torch.cat([joint, u_cross], 1), torch.cat([u_cross.T, u_cov], 1)])
+        cov = joint.reshape(-1)[pick_cov].view(ny + nu, ny + nu)
+        mean = torch.cat([mean, x_mean, u_mean])[pick]
     return Predictive(mean=torch.cat(means), var=torch.cat(variances))

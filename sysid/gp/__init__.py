@@ -9,7 +9,7 @@ import pyro
 
 from sysid.gp.kernels import SquaredExponential
 from sysid.gp.linalg import CholeskyResult, jitter_cholesky
-from sysid.gp.moment_matching import MomentMatch, moment_match
+from sysid.gp.moment_matching import MomentMatch, MomentMatcher, moment_match
 from sysid.gp.sparse import GPPosterior, SparseGP
 
 # Parameters of every PyroModule live in the module, not in Pyro's global param store: two
@@ -21,6 +21,7 @@ __all__ = [
     "CholeskyResult",
     "GPPosterior",
     "MomentMatch",
+    "MomentMatcher",
     "SparseGP",
     "SquaredExponential",
     "jitter_cholesky",
