@@ -1,4 +1,33 @@
-"""Exact moment matching of a Gaussian input through SE-kernel GPs.
+r"""Exact moment matching of a Gaussian input through SE-kernel GPs.
+
+With :math:`\nu_i = z_i - \mu`, :math:`\Lambda_e = \mathrm{diag}(l_e^2)`:
+
+.. math::
+    q_{ei} = \sigma_{f,e}^2\, |\Sigma\Lambda_e^{-1} + I|^{-1/2}
+             \exp(-\tfrac12 \nu_i^\top (\Sigma + \Lambda_e)^{-1} \nu_i), \quad
+    \mathbb{E}[f_e] = q_e^\top \beta_e,
+
+    \mathrm{Cov}[x, f_e] = \Sigma (\Sigma + \Lambda_e)^{-1}
+                           \textstyle\sum_i \beta_{ei} q_{ei} \nu_i,
+
+    \mathbb{E}[f_a f_b] = \beta_a^\top Q_{ab} \beta_b, \quad
+    Q_{abij} = \frac{k_a(z_i, \mu) k_b(z_j, \mu)}{\sqrt{|R_{ab}|}}
+               \exp(\tfrac12 \zeta_{ij}^\top R_{ab}^{-1}\Sigma\, \zeta_{ij}),
+
+with :math:`R_{ab} = \Sigma(\Lambda_a^{-1} + \Lambda_b^{-1}) + I`,
+:math:`\zeta_{ij} = \Lambda_a^{-1}\nu_i + \Lambda_b^{-1}\nu_j`, and the expected posterior
+variance :math:`\sigma_{f,a}^2 - \mathrm{tr}(A_a Q_{aa})` added on the diagonal.
+
+Only Cholesky factors are needed, also where :math:`\Sigma` is singular (known inputs in a
+window): with :math:`\Lambda_{ab} = (\Lambda_a^{-1} + \Lambda_b^{-1})^{-1}`,
+:math:`T_{ab} = R_{ab}^{-1}\Sigma = \Sigma - \Sigma(\Sigma + \Lambda_{ab})^{-1}\Sigma` and
+:math:`|R_{ab}| = |\Sigma + \Lambda_{ab}| / |\Lambda_{ab}|`.
+
+Free simulation calls this once per time step on tiny tensors, where the cost is the
+number of operations, not arithmetic: what depends on the GP alone is computed once
+(:class:`MomentMatcher`), and the gradient is the adjoint written out
+(:class:`_Moments`), one autograd node per call instead of about a hundred (checked against
+autograd through the textbook formulas to 1e-10 in ``tests/sysid/gp/test_moment_matching.py``).
 
 References:
     Quinonero-Candela, Girard & Rasmussen (2002); Deisenroth (2010);
@@ -8,6 +37,7 @@ References:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -41,33 +71,141 @@ def _factor(matrix: Tensor) -> Tensor:
     return factor
 
 
+@dataclass(frozen=True)
+class _Derived:
+    """Functions of the lengthscales and variances, detached (the adjoint accounts for them)."""
+
+    diag_lam: Tensor  # (E, D, D)
+    diag_lam_ab: Tensor  # (E, E, D, D)
+    log_sf2: Tensor  # (E,)
+    log_scale: Tensor  # log sf2 + 0.5 sum log lam, (E,)
+    half_log_lam_ab: Tensor  # (E, E)
+
+
+class _Moments(torch.autograd.Function):
+    """``apply(mean, cov, inducing, beta, precision, variance, lam, inv_lam, lam_ab,
+    derived)``: the moments (mean, cov, input_cov, input_gain) and their adjoint."""
+
+    @staticmethod
+    def forward(
+        ctx: Any,
+        mean: Tensor,
+        cov: Tensor,
+        inducing: Tensor,
+        beta: Tensor,
+        precision: Tensor,
+        variance: Tensor,
+        lam: Tensor,
+        inv_lam: Tensor,
+        lam_ab: Tensor,
+        derived: _Derived,
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        nu = inducing - mean[:, None, :]  # (B, P, D)
+        # mean and input-output covariance: w = L^-1 nu with L L^T = Sigma + Lambda_e
+        chol = _factor(cov[:, None] + derived.diag_lam)  # (B, E, D, D)
+        w = torch.linalg.solve_triangular(chol, nu[:, None].mT, upper=False)  # (B, E, D, P)
+        half_logdet = chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)  # (B, E)
+        q = (
+            (derived.log_scale - half_logdet)[..., None] - 0.5 * torch.linalg.vecdot(w, w, dim=-2)
+        ).exp()
+        bq = beta * q  # (B, E, P)
+        out_mean = bq.sum(-1)  # (B, E)
+        # (Sigma + Lambda)^-1 sum_i bq_i nu_i = L^-T (w bq)
+        gain = torch.linalg.solve_triangular(chol.mT, w @ bq[..., None], upper=True)
+        input_gain = gain.squeeze(-1).mT  # (B, D, E)
+
+        # second moments, per output pair (a, b): T_ab = T_ba symmetric
+        sigma = cov[:, None, None]  # (B, 1, 1, D, D)
+        chol_ab = _factor(sigma + derived.diag_lam_ab)  # (B, E, E, D, D)
+        v = torch.linalg.solve_triangular(chol_ab, sigma.expand_as(chol_ab), upper=False)
+        t = sigma - v.mT @ v
+        half_logdet_r = chol_ab.diagonal(dim1=-2, dim2=-1).log().sum(-1) - derived.half_log_lam_ab
+        zeta = nu[:, None] * inv_lam[:, None, :]  # (B, E, P, D)
+        log_k = derived.log_sf2[:, None] - 0.5 * torch.linalg.vecdot(nu[:, None], zeta)  # (B, E, P)
+        zeta_t = zeta[:, :, None] @ t  # (B, E, E, P, D): zeta_a T_ab
+        cross = zeta_t @ zeta[:, None].mT  # (B, E, E, P, P): zeta_a,i T_ab zeta_b,j
+        # with zeta_a,i T_ab zeta_a,i; the b-side term is its transpose in (a, b)
+        own = log_k[:, :, None] + 0.5 * torch.linalg.vecdot(
+            zeta_t, zeta[:, :, None]
+        )  # (B, E, E, P)
+        log_qq = cross + own[..., :, None] + own.transpose(1, 2)[..., None, :]
+        qq = (log_qq - half_logdet_r[..., None, None]).exp()  # (B, E, E, P, P)
+        qq_beta = (qq @ beta[:, :, None]).squeeze(-1)  # (B, E, E, P): Q_ab beta_b
+        second = (qq_beta * beta[:, None]).sum(-1)  # (B, E, E)
+        diag_qq = qq.diagonal(dim1=1, dim2=2).movedim(-1, 1)  # (B, E, P, P)
+        expected_var = variance - (precision * diag_qq).sum((-1, -2))
+        out_cov = second - out_mean[:, :, None] * out_mean[:, None, :]
+        out_cov = 0.5 * (out_cov + out_cov.mT) + torch.diag_embed(expected_var)
+        ctx.save_for_backward(nu, cov, chol, w, q, bq, out_mean, input_gain, chol_ab, t,
+                              zeta, zeta_t, qq, qq_beta, beta, precision, variance, lam,
+                              inv_lam, lam_ab)  # fmt: skip
+        return out_mean, out_cov, cov @ input_gain, input_gain
+
+    @staticmethod
+    def backward(
+        ctx: Any, g_out_mean: Tensor, g_out_cov: Tensor, g_input_cov: Tensor, g_input_gain: Tensor
+    ) -> tuple[Tensor | None, ...]:
+        (nu, cov, chol, w, q, bq, out_mean, input_gain, chol_ab, t, zeta, zeta_t, qq, qq_beta,
+         beta, precision, variance, lam, inv_lam, lam_ab) = ctx.saved_tensors  # fmt: skip
+        # output covariance: sym(second - m m^T) + diag(expected variance)
+        g_sym = 0.5 * (g_out_cov + g_out_cov.mT)  # (B, E, E)
+        g_ev = g_out_cov.diagonal(dim1=-2, dim2=-1)  # (B, E)
+        g_m = g_out_mean - 2 * (g_sym @ out_mean[..., None]).squeeze(-1)
+        g_variance = g_ev.sum(0)
+        diag_qq = qq.diagonal(dim1=1, dim2=2).movedim(-1, 1)
+        g_precision = -(g_ev[..., None, None] * diag_qq).sum(0)
+        # second_ab = beta_a^T Q_ab beta_b, and the expected variance's tr(A_a Q_aa)
+        g_qq = g_sym[..., None, None] * (beta[:, None, :, None] * beta[None, :, None, :])
+        g_qq.diagonal(dim1=1, dim2=2).sub_(g_ev[:, None, None, :] * precision.permute(1, 2, 0))
+        g_beta = 2 * (g_sym[..., None] * qq_beta).sum((0, 2))  # Q_ab = Q_ba^T
+        g_log_qq = g_qq * qq
+        g_half_logdet_r = -g_log_qq.sum((-1, -2))  # (B, E, E)
+        g_own = g_log_qq.sum(-1) + g_log_qq.sum(-2).transpose(1, 2)  # (B, E, E, P)
+        g_log_k = g_own.sum(2)  # (B, E, P)
+        g_zeta_t = 0.5 * g_own[..., None] * zeta[:, :, None] + g_log_qq @ zeta[:, None]
+        g_zeta = (0.5 * g_own[..., None] * zeta_t + g_zeta_t @ t).sum(2) + (
+            g_log_qq.mT @ zeta_t
+        ).sum(1)  # (B, E, P, D)
+        g_t = zeta[:, :, None].mT @ g_zeta_t  # (B, E, E, D, D)
+        # log_k = log sf2 - 0.5 sum nu^2 / lam, zeta = nu / lam
+        g_log_sf2 = g_log_k.sum((0, 2))
+        g_nu = (g_zeta * inv_lam[:, None, :] - g_log_k[..., None] * zeta).sum(1)  # (B, P, D)
+        g_inv_lam = ((g_zeta - 0.5 * g_log_k[..., None] * nu[:, None]) * nu[:, None]).sum((0, 2))
+        # T = Sigma - Sigma S^-1 Sigma and 0.5 log|S|, S = Sigma + Lambda_ab
+        g_t = 0.5 * (g_t + g_t.mT)
+        s_inv = torch.cholesky_inverse(chol_ab)
+        s_inv_sigma = s_inv @ cov[:, None, None]
+        g_s = s_inv_sigma @ g_t @ s_inv_sigma.mT + 0.5 * g_half_logdet_r[..., None, None] * s_inv
+        g_cov = (g_t - g_t @ s_inv_sigma.mT - s_inv_sigma @ g_t + g_s).sum((1, 2))  # (B, D, D)
+        g_lam_ab = (
+            g_s.diagonal(dim1=-2, dim2=-1).sum(0) - 0.5 * g_half_logdet_r.sum(0)[..., None] / lam_ab
+        )
+
+        # input-output covariance Sigma h with h = S^-1 nu^T bq, S = Sigma + Lambda_e
+        g_cov = g_cov + g_input_cov @ input_gain.mT
+        g_h = (g_input_gain + cov @ g_input_cov).mT[..., None]  # (B, E, D, 1)
+        g_y = torch.cholesky_solve(g_h, chol)  # (B, E, D, 1)
+        g_s1 = -g_y @ input_gain.mT[..., None, :]  # (B, E, D, D)
+        g_nu = g_nu + (g_y.mT * bq[..., None]).sum(1)
+        g_bq = g_m[..., None] + (nu[:, None] @ g_y).squeeze(-1)  # (B, E, P)
+        g_beta = g_beta + (g_bq * q).sum(0)
+        g_log_q = g_bq * bq
+        # log q = log sf2 + 0.5 sum log lam - 0.5 log|S| - 0.5 nu^T S^-1 nu
+        g_scale = g_log_q.sum((0, 2))
+        sol = torch.linalg.solve_triangular(chol.mT, w, upper=True)  # S^-1 nu^T, (B, E, D, P)
+        g_nu = g_nu - (g_log_q[:, :, None, :] * sol).sum(1).mT
+        g_s1 = g_s1 + 0.5 * (sol * g_log_q[:, :, None, :]) @ sol.mT
+        g_s1 = g_s1 - 0.5 * g_log_q.sum(-1)[..., None, None] * torch.cholesky_inverse(chol)
+        g_cov = g_cov + g_s1.sum(1)
+        g_lam = g_s1.diagonal(dim1=-2, dim2=-1).sum(0) + 0.5 * g_scale[:, None] / lam
+        g_variance = g_variance + (g_log_sf2 + g_scale) / variance
+        g_cov = 0.5 * (g_cov + g_cov.mT)  # Sigma is symmetric: the symmetric part counts
+        return (-g_nu.sum(1), g_cov, g_nu.sum(0), g_beta, g_precision, g_variance, g_lam,
+                g_inv_lam, g_lam_ab, None)  # fmt: skip
+
+
 class MomentMatcher:
-    r"""Moment matching through one GP: :func:`moment_match` with what depends on the GP
-    alone computed once (free simulation calls it once per time step, on tiny tensors, so
-    the number of operations per call is what costs).
-
-    With :math:`\nu_i = z_i - \mu`, :math:`\Lambda_e = \mathrm{diag}(l_e^2)`:
-
-    .. math::
-        q_{ei} = \sigma_{f,e}^2\, |\Sigma\Lambda_e^{-1} + I|^{-1/2}
-                 \exp(-\tfrac12 \nu_i^\top (\Sigma + \Lambda_e)^{-1} \nu_i), \quad
-        \mathbb{E}[f_e] = q_e^\top \beta_e,
-
-        \mathrm{Cov}[x, f_e] = \Sigma (\Sigma + \Lambda_e)^{-1}
-                               \textstyle\sum_i \beta_{ei} q_{ei} \nu_i,
-
-        \mathbb{E}[f_a f_b] = \beta_a^\top Q_{ab} \beta_b, \quad
-        Q_{abij} = \frac{k_a(z_i, \mu) k_b(z_j, \mu)}{\sqrt{|R_{ab}|}}
-                   \exp(\tfrac12 \zeta_{ij}^\top R_{ab}^{-1}\Sigma\, \zeta_{ij}),
-
-    with :math:`R_{ab} = \Sigma(\Lambda_a^{-1} + \Lambda_b^{-1}) + I`,
-    :math:`\zeta_{ij} = \Lambda_a^{-1}\nu_i + \Lambda_b^{-1}\nu_j`, and the expected
-    posterior variance :math:`\sigma_{f,a}^2 - \mathrm{tr}(A_a Q_{aa})` added on the diagonal.
-
-    Only Cholesky factors are needed, also where :math:`\Sigma` is singular (known inputs
-    in a window): with :math:`\Lambda_{ab} = (\Lambda_a^{-1} + \Lambda_b^{-1})^{-1}`,
-    :math:`R_{ab}^{-1}\Sigma = \Sigma - \Sigma(\Sigma + \Lambda_{ab})^{-1}\Sigma` and
-    :math:`|R_{ab}| = |\Sigma + \Lambda_{ab}| / |\Lambda_{ab}|`.
+    """Moment matching through one GP (module docstring), for many calls.
 
     Args:
         posterior: the GP predictor (differentiable: gradients reach its tensors).
@@ -75,67 +213,42 @@ class MomentMatcher:
 
     def __init__(self, posterior: GPPosterior) -> None:
         self.posterior = posterior
-        lam = posterior.lengthscale**2  # (E, D)
-        self.inv_lam = 1 / lam
-        lam_ab = 1 / (self.inv_lam[:, None] + self.inv_lam[None])  # (E, E, D)
-        self.diag_lam, self.diag_lam_ab = torch.diag_embed(lam), torch.diag_embed(lam_ab)
-        self.log_sf2 = posterior.variance.log()
-        self.log_scale = self.log_sf2 + 0.5 * lam.log().sum(-1)  # (E,)
-        self.half_log_lam_ab = 0.5 * lam_ab.log().sum(-1)  # (E, E)
-        self.beta_b = posterior.beta[:, :, None]  # (E, P, 1)
+        self.lam = posterior.lengthscale**2  # (E, D)
+        self.inv_lam = 1 / self.lam
+        self.lam_ab = 1 / (self.inv_lam[:, None] + self.inv_lam[None])  # (E, E, D)
+        with torch.no_grad():
+            log_sf2 = posterior.variance.log()
+            self.derived = _Derived(
+                diag_lam=torch.diag_embed(self.lam),
+                diag_lam_ab=torch.diag_embed(self.lam_ab),
+                log_sf2=log_sf2,
+                log_scale=log_sf2 + 0.5 * self.lam.log().sum(-1),
+                half_log_lam_ab=0.5 * self.lam_ab.log().sum(-1),
+            )
 
     def __call__(self, mean: Tensor, cov: Tensor) -> MomentMatch:
-        """Moments at inputs of mean ``(B, D)`` and covariance ``(B, D, D)``."""
+        """Moments at inputs of mean ``(B, D)`` and symmetric covariance ``(B, D, D)``."""
         if mean.ndim != 2 or cov.shape != (*mean.shape, mean.shape[-1]):
             raise ValueError(
                 f"mean {tuple(mean.shape)} and cov {tuple(cov.shape)} must be (B, D), (B, D, D)"
             )
-        post, beta = self.posterior, self.posterior.beta
-        nu = post.inducing - mean[:, None, :]  # (B, P, D)
-
-        # mean and input-output covariance: w = L^-1 nu with L L^T = Sigma + Lambda_e
-        chol = _factor(cov[:, None] + self.diag_lam)  # (B, E, D, D)
-        w = torch.linalg.solve_triangular(chol, nu[:, None].mT, upper=False)  # (B, E, D, P)
-        half_logdet = chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)  # (B, E)
-        log_q = (self.log_scale - half_logdet)[..., None] - 0.5 * (w * w).sum(-2)  # (B, E, P)
-        bq = beta * log_q.exp()  # (B, E, P)
-        out_mean = bq.sum(-1)  # (B, E)
-        # (Sigma + Lambda)^-1 sum_i bq_i nu_i = L^-T (w bq)
-        gain = torch.linalg.solve_triangular(chol.mT, w @ bq[..., None], upper=True)
-        input_gain = gain.squeeze(-1).mT  # (B, D, E)
-
-        # second moments: T_ab = R_ab^-1 Sigma, symmetric in (a, b) and as a matrix
-        sigma = cov[:, None, None]  # (B, 1, 1, D, D)
-        chol_ab = _factor(sigma + self.diag_lam_ab)  # (B, E, E, D, D)
-        v = torch.linalg.solve_triangular(chol_ab, sigma.expand_as(chol_ab), upper=False)
-        t = sigma - v.mT @ v
-        half_logdet_r = chol_ab.diagonal(dim1=-2, dim2=-1).log().sum(-1) - self.half_log_lam_ab
-        zeta = nu[:, None] * self.inv_lam[:, None, :]  # (B, E, P, D)
-        log_k = self.log_sf2[:, None] - 0.5 * (nu[:, None] * zeta).sum(-1)  # (B, E, P)
-        zeta_t = zeta[:, :, None] @ t  # (B, E, E, P, D): zeta_a T_ab
-        cross = zeta_t @ zeta[:, None].mT  # (B, E, E, P, P): zeta_a,i T_ab zeta_b,j
-        # with zeta_a,i T_ab zeta_a,i; the b-side term is its transpose in (a, b)
-        own = log_k[:, :, None] + 0.5 * (zeta_t * zeta[:, :, None]).sum(-1)  # (B, E, E, P)
-        log_qq = cross + own[..., :, None] + own.transpose(1, 2)[..., None, :]
-        qq = (log_qq - half_logdet_r[..., None, None]).exp()  # (B, E, E, P, P)
-        second = ((qq @ self.beta_b).squeeze(-1) * beta[:, None]).sum(-1)  # (B, E, E)
-        diag_qq = qq.diagonal(dim1=1, dim2=2).movedim(-1, 1)  # (B, E, P, P)
-        expected_var = post.variance - (post.precision * diag_qq).sum((-1, -2))
-        out_cov = second - out_mean[:, :, None] * out_mean[:, None, :]
-        out_cov = 0.5 * (out_cov + out_cov.mT) + torch.diag_embed(expected_var)
-        return MomentMatch(
-            mean=out_mean, cov=out_cov, input_cov=cov @ input_gain, input_gain=input_gain
-        )
+        post = self.posterior
+        out_mean, out_cov, input_cov, input_gain = _Moments.apply(  # type: ignore[no-untyped-call]
+            mean, cov, post.inducing, post.beta, post.precision, post.variance, self.lam,
+            self.inv_lam, self.lam_ab, self.derived,
+        )  # fmt: skip
+        return MomentMatch(mean=out_mean, cov=out_cov, input_cov=input_cov, input_gain=input_gain)
 
 
 def moment_match(posterior: GPPosterior, mean: Tensor, cov: Tensor) -> MomentMatch:
     """Mean, covariance and input-output covariance of a GP at a Gaussian input
-    (:class:`MomentMatcher`, which is faster for many calls through one GP).
+    (:class:`MomentMatcher` for many calls through one GP).
 
     Args:
         posterior: the GP predictor.
         mean: input means, shape ``(B, D)``.
-        cov: input covariances, shape ``(B, D, D)``; zero gives the deterministic prediction.
+        cov: input covariances, shape ``(B, D, D)``, symmetric; zero gives the deterministic
+            prediction.
 
     Returns:
         The moments; differentiable with respect to all arguments.
