@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -25,12 +26,13 @@ def test_bench_writes_rows_curves_figures_and_runs(tmp_path: Path, own_tracking_
     import mlflow
 
     out = tmp_path / "ddopg.json"
-    result = bench_ddopg(["cartpole"], ["ddopg", "reinforce", "ppo"], [404], 2048, str(out))
+    # the flow's outputs, not learning: 300 steps (PPO still collects its first 2048-step batch)
+    result = bench_ddopg(["cartpole"], ["ddopg", "reinforce", "ppo"], [404], 300, str(out))
     assert json.loads(out.read_text()) == json.loads(json.dumps(result))
     rows = {r["algo"]: r for r in result["rows"]}
     assert set(rows) == {"ddopg", "reinforce", "ppo"}
     for row in rows.values():
-        assert row["env_steps"] >= 2000 and row["episodes"] >= 5
+        assert row["env_steps"] >= 250 and row["episodes"] >= 5
         assert "steps_to_95" in row and row["first_return"] > 0
     summary = {s["algo"]: s for s in result["summary"]}
     assert summary["ddopg"]["steps_to_95_median"] >= 95
@@ -61,17 +63,20 @@ def test_variants_parse_and_bad_names_are_refused() -> None:
 @pytest.mark.usefixtures("one_thread")
 def test_registered_policy_resumes_in_a_fresh_process(own_tracking_store: str) -> None:
     """The resumed run's first rollout is the registered policy's (not a fresh MLP's), and its
-    buffer holds every stored trajectory plus the new ones."""
+    buffer holds every stored trajectory plus the new ones. A mechanism check: 300 steps (about
+    25 short episodes) train a policy that differs from the random MLP; learning is checked in
+    tests/policies/test_ddopg.py."""
     import mlflow
 
-    trained = train_ddopg("cartpole", 1500, seed=11, progress=False)
+    trained = train_ddopg("cartpole", 300, seed=11, progress=False)
     saved = load_registered("models:/cartpole-ddopg@latest")
-    assert len(saved.buffer) == trained["trajectories"] and saved.total_steps >= 1500
+    assert len(saved.buffer) == trained["trajectories"] and saved.total_steps >= 300
     env = make_env("cartpole")
-    expected = rollout(env, saved.shape, saved.params, seed=0 + len(saved.buffer)).ret
+    first = rollout(env, saved.shape, saved.params, seed=0 + len(saved.buffer))
+    expected = first.ret
     fresh_first = trained["first_return"]
     command = [sys.executable, "-m", "pipelines.cli", "ddopg", "--env", "cartpole",
-               "--steps", "300", "--resume", "models:/cartpole-ddopg@latest"]  # fmt: skip
+               "--steps", "100", "--resume", "models:/cartpole-ddopg@latest"]  # fmt: skip
     done = subprocess.run(
         command, capture_output=True, text=True, timeout=600, env=os.environ.copy()
     )
@@ -83,8 +88,14 @@ def test_registered_policy_resumes_in_a_fresh_process(own_tracking_store: str) -
     assert str(latest.version) == "2"
     resumed = load_registered("models:/cartpole-ddopg/2")
     assert len(resumed.buffer) > len(saved.buffer)
-    assert resumed.total_steps >= saved.total_steps + 300
+    assert resumed.total_steps >= saved.total_steps + 100
     assert resumed.curve.returns[: len(saved.curve.returns)] == saved.curve.returns
+    n = len(saved.buffer)
+    for old, kept in zip(saved.buffer.trajectories, resumed.buffer.trajectories[:n], strict=True):
+        np.testing.assert_array_equal(kept.states, old.states)
+    # the first new rollout acted with the registered parameters, from the reset seed it names
+    np.testing.assert_array_equal(resumed.buffer.trajectories[n].params, saved.params.numpy())
+    np.testing.assert_array_equal(resumed.buffer.trajectories[n].states, first.states)
     policy = mlflow.pyfunc.load_model("models:/cartpole-ddopg@latest")
     import pandas as pd
 
