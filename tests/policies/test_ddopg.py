@@ -1,5 +1,5 @@
 """DD-OPG's pieces: buffer, selection, learning curve, environments, baselines, persistence,
-and that the learner improves on cartpole."""
+and (slow) that the learner improves on cartpole."""
 
 from __future__ import annotations
 
@@ -128,20 +128,33 @@ def test_reward_to_go_and_linear_baseline() -> None:
 
 @pytest.mark.mujoco
 @pytest.mark.usefixtures("one_thread")
-def test_ddopg_learns_cartpole_and_round_trips(tmp_path: Path) -> None:
+def test_a_saved_learner_is_restored_exactly(tmp_path: Path) -> None:
+    """After a few iterations the saved learner is restored exactly, and a corrupt file is
+    named (learning itself: the slow test below)."""
+    agent = Ddopg.fresh(make_env("cartpole"), DdopgConfig(), seed=11)
+    for _ in range(5):
+        agent.iterate()
+    folder = save_ddopg(SavedDdopg.of(agent, "cartpole", 100), tmp_path / "ddopg")
+    saved = load_ddopg(folder)
+    torch.testing.assert_close(saved.params, agent.params, rtol=0, atol=0)
+    assert len(saved.buffer) == len(agent.buffer) == 5 and saved.total_steps == agent.total_steps
+    assert saved.curve.returns == agent.curve.returns
+    for kept, trajectory in zip(saved.buffer.trajectories, agent.buffer.trajectories, strict=True):
+        np.testing.assert_array_equal(kept.actions, trajectory.actions)
+    (folder / "params.safetensors").write_bytes(b"not safetensors")
+    with pytest.raises(ValueError, match=r"params\.safetensors: unreadable"):
+        load_ddopg(folder)
+
+
+@pytest.mark.slow
+@pytest.mark.mujoco
+@pytest.mark.usefixtures("one_thread")
+def test_ddopg_learns_cartpole() -> None:
     """From a random MLP that drops the pole at once to a full episode of 100 within 80
-    iterations; the saved learner is restored exactly, and a corrupt file is named."""
+    iterations (about a minute: `make test-slow`)."""
     agent = Ddopg.fresh(make_env("cartpole"), DdopgConfig(), seed=11)
     while len(agent.buffer) < 80 and agent.curve.steps_to(95) is None:
         agent.iterate()
     first = agent.curve.returns[0]
     assert first <= 10  # this seed's random MLP drops the pole at once
     assert max(agent.curve.returns) >= 95
-    folder = save_ddopg(SavedDdopg.of(agent, "cartpole", 100), tmp_path / "ddopg")
-    saved = load_ddopg(folder)
-    torch.testing.assert_close(saved.params, agent.params, rtol=0, atol=0)
-    assert len(saved.buffer) == len(agent.buffer) and saved.total_steps == agent.total_steps
-    assert saved.curve.returns == agent.curve.returns
-    (folder / "params.safetensors").write_bytes(b"not safetensors")
-    with pytest.raises(ValueError, match=r"params\.safetensors: unreadable"):
-        load_ddopg(folder)
