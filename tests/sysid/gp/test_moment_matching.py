@@ -49,7 +49,16 @@ def textbook_moment_match(post: GPPosterior, mean: Tensor, cov: Tensor) -> tuple
     return out_mean, out_cov, cov @ input_gain, input_gain
 
 
-CASES = [(0, 1, 1, 1), (1, 3, 2, 2), (2, 4, 3, 1), (3, 6, 2, 3)]
+# (seed, D, E, B): B = E = 1 takes the single-output path
+CASES = [
+    (0, 1, 1, 1),
+    (1, 3, 2, 2),
+    (2, 4, 3, 1),
+    (3, 6, 2, 3),
+    (4, 5, 1, 1),
+    (5, 20, 1, 1),
+    (6, 3, 1, 2),
+]
 
 
 def _inputs(seed: int, dim: int, batch: int) -> tuple[Tensor, Tensor]:
