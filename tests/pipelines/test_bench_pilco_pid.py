@@ -5,7 +5,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from typer.testing import CliRunner
+
 from pipelines.bench_pilco_pid import bench_pilco_pid
+from pipelines.cli import app
 from sysid.data import list_datasets, read_dataset
 
 
@@ -49,8 +52,9 @@ def test_registered_models_hand_over_to_tune_pid_in_a_fresh_process(
     import pandas as pd
 
     store = tmp_path / "store"
+    # the hand-over, not tuning: one iteration after the random rollouts registers the models
     bench_pilco_pid(
-        "double-integrator", [2], str(tmp_path / "p.json"), str(store), ["pilco-pid"], 4
+        "double-integrator", [2], str(tmp_path / "p.json"), str(store), ["pilco-pid"], 1
     )
     client = mlflow.MlflowClient()
     for name in ("double-integrator-gp-narx", "double-integrator-pid"):
@@ -61,7 +65,7 @@ def test_registered_models_hand_over_to_tune_pid_in_a_fresh_process(
     assert np.abs(commands.to_numpy()).max() <= 2.0  # squashed to the command limit
     command = [
         sys.executable, "-m", "pipelines.cli", "tune-pid", "--plant", "double-integrator",
-        "--model-uri", "models:/double-integrator-gp-narx@champion", "--iterations", "2",
+        "--model-uri", "models:/double-integrator-gp-narx@champion", "--iterations", "1",
         "--store", str(store),
     ]  # fmt: skip
     tuned = subprocess.run(
@@ -71,12 +75,11 @@ def test_registered_models_hand_over_to_tune_pid_in_a_fresh_process(
     assert "balanced after" in tuned.stdout or "not balanced" in tuned.stdout
     runs = mlflow.search_runs(filter_string="attributes.run_name = 'tune-pid-double-integrator'",
                               search_all_experiments=True)  # fmt: skip
-    assert len(runs) == 1 and runs["params.earlier_rollouts"][0] != "0"
-    missing = subprocess.run(
-        [*command[:7], "models:/no-such-model@champion", "--store", str(store)],
-        capture_output=True, text=True, timeout=300, env=os.environ.copy(),
-    )  # fmt: skip
-    assert missing.returncode == 1 and "no-such-model" in missing.stdout + missing.stderr
+    recorded = read_dataset(store, "double-integrator-pilco-pid-seed2").experiments
+    assert len(runs) == 1 and runs["params.earlier_rollouts"][0] == str(len(recorded))
+    missing = CliRunner().invoke(app, [*command[3:7], "models:/no-such-model@champion",
+                                       "--store", str(store)])  # fmt: skip
+    assert missing.exit_code == 1 and "no-such-model" in missing.output
     plant = subprocess.run(
         [sys.executable, "-m", "pipelines.cli", "tune-pid", "--plant", "moon-lander",
          "--model-uri", "models:/x@champion"], capture_output=True, text=True, timeout=300,
