@@ -80,6 +80,8 @@ class _Derived:
     log_sf2: Tensor  # (E,)
     log_scale: Tensor  # log sf2 + 0.5 sum log lam, (E,)
     half_log_lam_ab: Tensor  # (E, E)
+    eye: Tensor  # (D, D)
+    beta_outer_minus_precision: Tensor  # beta beta^T - A, (E, P, P)
 
 
 class _Moments(torch.autograd.Function):
@@ -226,15 +228,18 @@ class _SingleMoments(torch.autograd.Function):
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         sigma, b = cov[0], beta[0]  # (D, D), (P,)
         nu = inducing - mean  # (P, D)
+        # explicit inverse factors: one solve each, then only products (cheaper than solves)
         chol = _factor(sigma + derived.diag_lam[0])
-        w = torch.linalg.solve_triangular(chol, nu.T, upper=False)  # (D, P)
+        chol_inv = torch.linalg.solve_triangular(chol, derived.eye, upper=False)
+        w = chol_inv @ nu.T  # (D, P)
         log_scale = derived.log_scale - chol.diagonal().log().sum()
         q = (log_scale - 0.5 * torch.linalg.vecdot(w, w, dim=0)).exp()  # (P,)
         bq = b * q
         out_mean = bq.sum()
-        gain = torch.linalg.solve_triangular(chol.T, w @ bq[:, None], upper=True)  # (D, 1)
+        gain = chol_inv.T @ (w @ bq[:, None])  # (D, 1)
         chol_ab = _factor(sigma + derived.diag_lam_ab[0, 0])
-        v = torch.linalg.solve_triangular(chol_ab, sigma, upper=False)
+        chol_ab_inv = torch.linalg.solve_triangular(chol_ab, derived.eye, upper=False)
+        v = chol_ab_inv @ sigma
         t = sigma - v.T @ v
         zeta = nu * inv_lam  # (P, D)
         zeta_t = zeta @ t
@@ -243,52 +248,54 @@ class _SingleMoments(torch.autograd.Function):
         own = own + (derived.log_sf2 - 0.5 * half_logdet_r)  # own_i + own_j: once each
         qq = torch.addmm(own[:, None] + own[None, :], zeta_t, zeta.T).exp()  # (P, P)
         qq_beta = qq @ b
-        expected_var = variance - torch.linalg.vecdot(precision[0].reshape(-1), qq.reshape(-1))
+        expected_var = variance - torch.dot(precision[0].reshape(-1), qq.reshape(-1))
         out_var = torch.dot(b, qq_beta) - out_mean * out_mean + expected_var
-        ctx.save_for_backward(nu, sigma, chol, w, q, bq, out_mean, gain, chol_ab, t, zeta,
-                              zeta_t, qq, qq_beta, b, precision, variance, lam, inv_lam,
-                              lam_ab)  # fmt: skip
+        ctx.save_for_backward(nu, sigma, chol_inv, w, q, bq, out_mean, gain, chol_ab_inv, zeta,
+                              zeta_t, qq, qq_beta, variance, lam, inv_lam, lam_ab,
+                              derived.beta_outer_minus_precision)  # fmt: skip
         return out_mean.view(1, 1), out_var.view(1, 1, 1), (sigma @ gain)[None], gain[None]
 
     @staticmethod
     def backward(
         ctx: Any, g_out_mean: Tensor, g_out_var: Tensor, g_input_cov: Tensor, g_input_gain: Tensor
     ) -> tuple[Tensor | None, ...]:
-        (nu, sigma, chol, w, q, bq, out_mean, gain, chol_ab, t, zeta, zeta_t, qq, qq_beta, b,
-         precision, variance, lam, inv_lam, lam_ab) = ctx.saved_tensors  # fmt: skip
+        (nu, sigma, chol_inv, w, q, bq, out_mean, gain, chol_ab_inv, zeta, zeta_t, qq, qq_beta,
+         variance, lam, inv_lam, lam_ab, second_weight) = ctx.saved_tensors  # fmt: skip
         g_var = g_out_var.reshape(1)
         g_m = g_out_mean.reshape(1) - 2 * g_var * out_mean
         g_precision = -g_var * qq[None]
         g_beta = 2 * g_var * qq_beta
         # Q's adjoint through second moment and expected variance, then through its exponent
-        g_log_qq = g_var * (torch.outer(b, b) - precision[0]) * qq  # symmetric
+        g_log_qq = g_var * second_weight[0] * qq  # symmetric
         g_half_logdet_r = -g_log_qq.sum()
         g_own = 2 * g_log_qq.sum(1)  # (P,)
         # exponent: zeta T zeta^T + own_i + own_j, own carrying 0.5 zeta_i T zeta_i
-        m = g_log_qq + torch.diag(0.5 * g_own)
+        m = g_log_qq
+        m.diagonal().add_(0.5 * g_own)
         g_zeta = 2 * (m @ zeta_t)
         g_t = zeta.T @ (m @ zeta)
         g_log_sf2 = g_own.sum()
         g_nu = g_zeta * inv_lam - g_own[:, None] * zeta
         g_inv_lam = (g_zeta * nu - 0.5 * g_own[:, None] * nu * nu).sum(0, keepdim=True)
         # T = Sigma - Sigma S^-1 Sigma and 0.5 log|S|, S = Sigma + Lambda / 2
-        s_inv = torch.cholesky_inverse(chol_ab)
+        s_inv = chol_ab_inv.T @ chol_ab_inv
         s_inv_sigma = s_inv @ sigma
         g_s = s_inv_sigma @ g_t @ s_inv_sigma.T + 0.5 * g_half_logdet_r * s_inv
         g_cov = g_t - g_t @ s_inv_sigma.T - s_inv_sigma @ g_t + g_s
         g_lam_ab = g_s.diagonal() - 0.5 * g_half_logdet_r / lam_ab.view(-1)
         # input-output covariance Sigma h with h = S^-1 nu^T bq, S = Sigma + Lambda
         g_cov = g_cov + g_input_cov[0] @ gain.T
-        g_y = torch.cholesky_solve(g_input_gain[0] + sigma @ g_input_cov[0], chol)  # (D, 1)
+        s1_inv = chol_inv.T @ chol_inv
+        g_y = s1_inv @ (g_input_gain[0] + sigma @ g_input_cov[0])  # (D, 1)
         g_s1 = -g_y @ gain.T
         g_bq = g_m + (nu @ g_y).squeeze(-1)  # (P,)
         g_beta = g_beta + g_bq * q
         g_log_q = g_bq * bq
         g_scale = g_log_q.sum()
-        sol = torch.linalg.solve_triangular(chol.T, w, upper=True)  # S^-1 nu^T, (D, P)
+        sol = chol_inv.T @ w  # S^-1 nu^T, (D, P)
         weighted = sol * g_log_q
         g_nu = g_nu + bq[:, None] * g_y.T - weighted.T
-        g_s1 = g_s1 + 0.5 * (weighted @ sol.T - g_scale * torch.cholesky_inverse(chol))
+        g_s1 = g_s1 + 0.5 * (weighted @ sol.T - g_scale * s1_inv)
         g_cov = g_cov + g_s1
         g_lam = g_s1.diagonal() + 0.5 * g_scale / lam[0]
         g_variance = g_var + (g_log_sf2 + g_scale) / variance
@@ -317,6 +324,9 @@ class MomentMatcher:
                 log_sf2=log_sf2,
                 log_scale=log_sf2 + 0.5 * self.lam.log().sum(-1),
                 half_log_lam_ab=0.5 * self.lam_ab.log().sum(-1),
+                eye=torch.eye(self.lam.shape[-1], dtype=self.lam.dtype, device=self.lam.device),
+                beta_outer_minus_precision=posterior.beta[:, :, None] * posterior.beta[:, None, :]
+                - posterior.precision,
             )
 
     def __call__(self, mean: Tensor, cov: Tensor) -> MomentMatch:
