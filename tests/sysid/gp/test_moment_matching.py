@@ -137,3 +137,40 @@ def test_an_input_covariance_made_indefinite_by_rounding_still_factorizes() -> N
         torch.linalg.cholesky(cov + torch.diag_embed(lam_ab))
     mm = moment_match(post, torch.zeros(1, 3, dtype=torch.float64), cov[None])
     assert torch.isfinite(mm.cov).all() and torch.isfinite(mm.mean).all()
+
+
+@pytest.mark.parametrize("outputs", [1, 2])
+def test_free_simulation_through_it_equals_the_textbook_one_with_gradients(outputs: int) -> None:
+    """40 moment-matched steps of a GP-NARX window (L_y = L_u = 2): the trajectory's moments
+    and their gradients in the GP's tensors, as MSGP trains them."""
+    from sysid.simulate import free_simulation
+
+    dim = 2 * outputs + 2
+    base = random_posterior(7 + outputs, dim, outputs)
+    g = torch.Generator().manual_seed(outputs)
+    u = torch.randn(40, 1, generator=g, dtype=torch.float64)
+    y_init = 0.3 * torch.randn(2, outputs, generator=g, dtype=torch.float64)
+    noise = torch.full((outputs,), 0.01, dtype=torch.float64)
+
+    def trajectory_gradients(fn: object) -> list[Tensor]:
+        leaves = [base.beta.clone().requires_grad_(), base.lengthscale.clone().requires_grad_(),
+                  base.variance.clone().requires_grad_()]  # fmt: skip
+        post = GPPosterior(inducing=base.inducing, beta=leaves[0], precision=base.precision,
+                           lengthscale=leaves[1], variance=leaves[2], noise=noise)  # fmt: skip
+
+        def step(mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+            out = fn(post, mean, cov)  # type: ignore[operator]
+            return out[0], out[1], out[2]
+
+        pred = free_simulation(step, u, y_init, 2, 2, feedback_noise=noise, output_noise=noise)
+        total = pred.mean.sin().sum() + pred.var.log().sum()
+        return [total.detach(), *torch.autograd.grad(total, leaves)]
+
+    def fast(post: GPPosterior, m: Tensor, c: Tensor) -> tuple[Tensor, ...]:
+        mm = MomentMatcher(post)(m, c)
+        return mm.mean, mm.cov, mm.input_cov
+
+    for got, want in zip(
+        trajectory_gradients(fast), trajectory_gradients(textbook_moment_match), strict=True
+    ):
+        torch.testing.assert_close(got, want, rtol=1e-8, atol=1e-10)
