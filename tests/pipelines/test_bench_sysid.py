@@ -153,12 +153,17 @@ def test_seed_shorthands() -> None:
 
 def test_dask_gives_the_sequential_numbers(tmp_path: Path) -> None:
     store = store_with(tmp_path / "store", "synthetic2")
-    one = run_benchmark(["synthetic2"], ["gp-narx"], [1, 2], tmp_path / "one.json", store)
-    two = run_benchmark(
-        ["synthetic2"], ["gp-narx"], [1, 2], tmp_path / "two.json", store, runner="dask"
+    options = {"gp-narx": {"num_steps": 50}}  # seeded training, not its result, is the point
+    one = run_benchmark(
+        ["synthetic2"], ["gp-narx"], [1, 2], tmp_path / "one.json", store, options=options
     )
+    two = run_benchmark(
+        ["synthetic2"], ["gp-narx"], [1, 2], tmp_path / "two.json", store, runner="dask",
+        options=options,
+    )  # fmt: skip
     assert [r["rmse"] for r in one["rows"]] == [r["rmse"] for r in two["rows"]]
     assert [r["nll"] for r in one["rows"]] == [r["nll"] for r in two["rows"]]
+    assert one["rows"][0]["rmse"] != one["rows"][1]["rmse"]  # the seeds reach the training
 
 
 def test_cli_runs_the_benchmark(tmp_path: Path) -> None:
