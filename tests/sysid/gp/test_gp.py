@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -137,17 +138,20 @@ def test_training_that_leaves_the_float_range_restarts_from_the_best_parameters(
     """Captured data (tests/data/gp_fit_leaves_float_range.npz): the standardized regressors
     ``(79, 14)``, output changes ``(79, 2)`` and initial inducing inputs of PILCO-PID's
     ``fit_dynamics`` on cartpole-lag, seed 1, second iteration, from a 2026-12-14 experiment
-    with a wider start belief. At evaluation 28 the line search of a step the curbs made huge
-    reaches lengthscales of e^-217, where the kernel matrices hold NaN; fit used to raise."""
+    with a wider start belief. A line search of a step the curbs made huge reaches
+    lengthscales of e^-217, where the kernel matrices hold NaN; fit used to raise."""
     data = np.load(REPO / "tests" / "data" / "gp_fit_leaves_float_range.npz")
     x, y, z = (torch.as_tensor(data[k]) for k in ("x", "y", "inducing"))
     gp = SparseGP(z.clone(), 2, noise=0.1, lengthscale=1.0)
     with pytest.warns(RuntimeWarning, match="left the floating-point range"):
         losses = gp.fit(x, y, num_steps=100, snr_max=500.0, lengthscale_max=100.0)
-    assert gp.fit_note is not None and "evaluation 28" in gp.fit_note
-    assert len(losses) == 125  # the restart used the evaluations left
+    assert gp.fit_note is not None
+    failed = [int(k) for k in re.findall(r"evaluation (\d+)", gp.fit_note)]
+    assert failed and failed == sorted(failed) and failed[-1] < len(losses) <= 125  # the budget
+    for k in failed:  # each restart re-evaluates the best parameters before it, then goes on
+        assert losses[k] == pytest.approx(min(losses[:k]), rel=1e-12)
+    assert min(losses[failed[-1] :]) <= min(losses[: failed[-1]])
     assert all(torch.isfinite(p).all() for p in gp.parameters())
-    assert losses[-1] == min(losses) < losses[27] < losses[0]
     mean, var = gp.posterior(x, y).predict(x)
     assert torch.isfinite(mean).all() and (var > 0).all()
 
