@@ -92,10 +92,22 @@ def test_closed_loop_trajectories_enter_the_likelihood_through_the_policy() -> N
     model = small_model(seed=6, steps=3)
     losses = model.fit([(u, y)], policies=[policy])
     assert len(losses) == 3 and all(torch.isfinite(torch.tensor(losses)))
-    trace = poutine.trace(model).get_trace([(u, y)], [policy])
-    open_loop = poutine.trace(model).get_trace([(u, y)], None)
-    # closed loop the simulated inputs come from the predicted outputs, not the recorded ones
-    assert trace.log_prob_sum() != open_loop.log_prob_sum()
+    # closed loop, the inputs after the first L come from the predicted outputs: recorded
+    # ones that are scrambled change the open-loop likelihood only
+    scrambled = u.clone()
+    scrambled[model.lag :] = torch.randn(60 - model.lag, 1, generator=g, dtype=torch.float64)
+
+    def log_prob(inputs: torch.Tensor, policies: list[LinearPolicy] | None) -> float:
+        trace = poutine.trace(model).get_trace([(inputs, y)], policies)
+        trace.compute_log_prob()
+        return float(trace.nodes["y_0"]["log_prob_sum"])
+
+    assert log_prob(scrambled, [policy]) == log_prob(u, [policy])
+    assert abs(log_prob(scrambled, None) - log_prob(u, None)) > 1.0
+    # and the observations are scored under the closed-loop free simulation
+    site = poutine.trace(model).get_trace([(u, y)], [policy]).nodes["y_0"]["fn"]
+    pred = model.simulate(u, y[: model.lag], policy=policy)
+    torch.testing.assert_close(site.base_dist.loc, pred.mean[model.lag :], rtol=1e-12, atol=0)
 
 
 def test_validation_picks_the_step_count_with_the_best_held_out_tails() -> None:
