@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -44,7 +46,9 @@ def test_a_non_finite_cost_keeps_the_best_finite_gains(monkeypatch: pytest.Monke
             return type(out)(out.y_mean, out.y_var, out.u_mean, out.u_var, out.cost * np.nan)
         return out
 
-    rollouts = run_pilco_pid(make_plant("double-integrator", seed=2), CONFIG).rollouts[:4]
+    no_iteration = dataclasses.replace(CONFIG, max_iterations=0)  # the random rollouts alone
+    rollouts = run_pilco_pid(make_plant("double-integrator", seed=2), no_iteration).rollouts
+    assert len(rollouts) == 4
     model = loop.fit_dynamics(rollouts, CONFIG)
     held = HeldPlant(make_plant("double-integrator"), 1)
     setup = closed_loop_setup(model, held, CONFIG)
