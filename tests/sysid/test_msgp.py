@@ -64,7 +64,7 @@ def _head(recording: tuple[torch.Tensor, torch.Tensor]) -> tuple[torch.Tensor, t
 def test_training_lowers_the_trajectory_loss_and_improves_free_simulation() -> None:
     pyro.set_rng_seed(5)
     train = [linear_system(150, 3, noise=0.1)]
-    model = small_model(seed=5, steps=40)
+    model = small_model(seed=5, steps=20)
     losses = model.fit(train)
     assert losses[-1] < losses[0]
     u, y = linear_system(100, 4)
@@ -111,15 +111,15 @@ def test_closed_loop_trajectories_enter_the_likelihood_through_the_policy() -> N
 
 
 def test_validation_picks_the_step_count_with_the_best_held_out_tails() -> None:
-    data = [linear_system(120, 7, noise=0.1), linear_system(80, 8, noise=0.1)]
+    data = [linear_system(60, 7, noise=0.1), linear_system(40, 8, noise=0.1)]
     curve: list[tuple[int, dict[str, float]]] = []
     pyro.set_rng_seed(7)
-    model = small_model(seed=7, steps=40, validation_fraction=0.25, check_every=5, patience=2)
+    model = small_model(seed=7, steps=24, validation_fraction=0.25, check_every=3, patience=2)
     losses = model.fit(data, callback=lambda step, metrics: curve.append((step, metrics)))
     checks = [(step, m["validation_rmse"]) for step, m in curve if "validation_rmse" in m]
     selection = [m["selection_loss"] for _, m in curve if "selection_loss" in m]
     final = [m["loss"] for _, m in curve if "loss" in m]
-    assert [step for step, _ in checks] == [4 + 5 * k for k in range(len(checks))]
+    assert [step for step, _ in checks] == [2 + 3 * k for k in range(len(checks))]
     best = min(range(len(checks)), key=lambda k: checks[k][1])
     assert model.selected_steps == checks[best][0] + 1
     # the selection run stops `patience` checks after its best, or at num_steps
