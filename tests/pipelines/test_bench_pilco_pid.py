@@ -72,9 +72,12 @@ def test_registered_models_hand_over_to_tune_pid_in_a_fresh_process(
         command, capture_output=True, text=True, timeout=600, env=os.environ.copy()
     )
     assert tuned.returncode == 0, tuned.stdout + tuned.stderr
-    assert "balanced after" in tuned.stdout or "not balanced" in tuned.stdout
     runs = mlflow.search_runs(filter_string="attributes.run_name = 'tune-pid-double-integrator'",
                               search_all_experiments=True)  # fmt: skip
+    # what it prints is what it recorded: the outcome, one iteration, the seconds on the plant
+    outcome = "balanced" if runs["metrics.success"][0] == 1.0 else "not balanced"
+    seconds = runs["metrics.interaction_seconds"][0]
+    assert f"\n{outcome} after 1 iteration(s), {seconds:.1f} s on the plant" in "\n" + tuned.stdout
     recorded = read_dataset(store, "double-integrator-pilco-pid-seed2").experiments
     assert len(runs) == 1 and runs["params.earlier_rollouts"][0] == str(len(recorded))
     missing = CliRunner().invoke(app, [*command[3:7], "models:/no-such-model@champion",

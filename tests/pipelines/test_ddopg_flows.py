@@ -13,11 +13,12 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from pipelines.bench_ddopg import bench_ddopg, ddopg_config, split_algorithms
+from pipelines.bench_ddopg import bench_ddopg, ddopg_config, split_algorithms, summarize
 from pipelines.cli import app
 from pipelines.train_ddopg import load_registered, train_ddopg
 from policies.ddopg import rollout
 from policies.environments import make_env
+from policies.learning_curve import LearningCurve
 
 runner = CliRunner()
 
@@ -35,7 +36,9 @@ def test_bench_writes_rows_curves_figures_and_runs(tmp_path: Path, own_tracking_
         assert row["env_steps"] >= 250 and row["episodes"] >= 5
         assert "steps_to_95" in row and row["first_return"] > 0
     summary = {s["algo"]: s for s in result["summary"]}
-    assert summary["ddopg"]["steps_to_95_median"] >= 95
+    for algo, row in rows.items():  # a seed that never reached 95 counts as its step budget
+        assert summary[algo]["steps_to_95_median"] == (row["steps_to_95"] or row["env_steps"])
+        assert summary[algo]["reached_95"] == int(row["steps_to_95"] is not None)
     assert result["config"]["ddopg"]["cartpole/ddopg"]["sigma"] == 1.0
     assert "| cartpole | ppo | 1 |" in out.with_suffix(".md").read_text()
     assert (tmp_path / "ddopg-figures" / "cartpole.html").stat().st_size > 1000
@@ -44,6 +47,24 @@ def test_bench_writes_rows_curves_figures_and_runs(tmp_path: Path, own_tracking_
     ddopg_run = runs[runs["tags.algo"] == "ddopg"]["run_id"].iloc[0]
     history = mlflow.MlflowClient().get_metric_history(ddopg_run, "episode_return")
     assert len(history) == rows["ddopg"]["episodes"]
+    history = sorted(history, key=lambda m: m.step)
+    logged = LearningCurve([m.step for m in history], [m.value for m in history])
+    assert logged.steps_to(95.0) == rows["ddopg"]["steps_to_95"]
+    assert logged.steps[-1] == rows["ddopg"]["env_steps"]
+    assert float(logged.smoothed()[-1]) == pytest.approx(rows["ddopg"]["final_return"])
+
+
+def test_the_summary_counts_every_seed() -> None:
+    """Median steps to 95 over all seeds, a seed that never reached it at its budget."""
+    rows = [
+        {"env": "cartpole", "algo": "ddopg", "steps_to_95": s, "env_steps": 3000,
+         "final_return": f}
+        for s, f in ((1000, 99.0), (None, 40.0), (2000, 97.0), (None, 60.0))
+    ]  # fmt: skip
+    (entry,) = summarize(rows)
+    assert entry["seeds"] == 4 and entry["reached_95"] == 2
+    assert entry["steps_to_95_median"] == 2500.0  # median of 1000, 2000, 3000, 3000
+    assert entry["steps_to_95_mean"] == 1500.0 and entry["final_return_mean"] == 74.0
 
 
 def test_variants_parse_and_bad_names_are_refused() -> None:
