@@ -25,8 +25,13 @@ def test_benchmark_outputs(tmp_path: Path) -> None:
     out = tmp_path / "bench.json"
     result = run_benchmark(["synthetic3"], ["arx", "gp-narx"], [1, 2], out, store)
     saved = json.loads(out.read_text())
-    assert saved == json.loads(json.dumps(result))
-    assert len(saved["rows"]) == 4
+    assert len(saved["rows"]) == 4 and len(result["rows"]) == 4
+    for entry in saved["summary"]:  # mean and std over the seeds of the rows it summarizes
+        rmse = [r["rmse"] for r in saved["rows"]
+                if (r["dataset"], r["model"]) == (entry["dataset"], entry["model"])]  # fmt: skip
+        assert entry["seeds"] == [1, 2] and len(rmse) == 2
+        assert entry["rmse_mean"] == pytest.approx(np.mean(rmse), rel=1e-12)
+        assert entry["rmse_std"] == pytest.approx(np.std(rmse), rel=1e-9, abs=1e-15)
     for row in saved["rows"]:
         assert set(row) == {
             "dataset",
