@@ -26,8 +26,10 @@ window): with :math:`\Lambda_{ab} = (\Lambda_a^{-1} + \Lambda_b^{-1})^{-1}`,
 Free simulation calls this once per time step on tiny tensors, where the cost is the
 number of operations, not arithmetic: what depends on the GP alone is computed once
 (:class:`MomentMatcher`), and the gradient is the adjoint written out
-(:class:`_Moments`), one autograd node per call instead of about a hundred (checked against
-autograd through the textbook formulas to 1e-10 in ``tests/sysid/gp/test_moment_matching.py``).
+(:class:`_Moments`, and :class:`_SingleMoments` for one input and one output), one
+autograd node per call instead of about a hundred. ``tests/sysid/gp/test_moment_matching.py``
+checks the moments against the textbook formulas to 1e-10 and the adjoint against autograd
+through them to 1e-9.
 
 References:
     Quinonero-Candela, Girard & Rasmussen (2002); Deisenroth (2010);
