@@ -4,7 +4,7 @@ as pyfunc models (:class:`pipelines.registry.DeftModel`), registered as
 
 Pyfunc of a policy: one row per controller period with the measured outputs ``y.<name>``
 (each the mean of the plant's samples over the period, as in training; optionally also the
-goals ``goal.<name>`` of the controlled ones) -> the squashed commands ``u.<name>`` of a
+goals ``goal.<name>`` of the controlled ones) -> the clipped commands ``u.<name>`` of a
 PID started fresh at the first row.
 
 Pyfunc of a dynamics model: one row per period of a recorded trajectory (``u.*``, ``y.*``)

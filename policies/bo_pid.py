@@ -16,7 +16,6 @@ from policies.pilco_pid import (
     PilcoPidConfig,
     gain_scale,
     rollout_cost,
-    squashed,
     succeeded,
 )
 from policies.plants.base import Plant, Rollout, run_episode
@@ -93,7 +92,7 @@ def tune_by_bayesian_optimization(
         xs.append(x)
         theta = (x * scale).numpy()
         controller = PIDController(config.structure, theta, held.dt, config.error_index)
-        rollout = run_episode(held, squashed(controller, held.command_limit))
+        rollout = run_episode(held, controller)  # the plant clips
         goal = np.zeros(len(config.error_index))
         evaluation = Evaluation(
             theta.tolist(),

@@ -1,5 +1,5 @@
 """Closed-form Gaussian expectations the policy search needs: PILCO's saturating cost and
-the sine squashing that keeps commands inside their limits.
+the moments of a command clipped to its limits.
 
 References:
     Doerr (2021), eq. 55; Deisenroth and Rasmussen (2011), PILCO.
@@ -7,8 +7,12 @@ References:
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
+
+_SQRT_2PI = math.sqrt(2 * math.pi)
 
 
 def saturating_cost(z: Tensor, target: Tensor, weight: Tensor) -> Tensor:
@@ -45,11 +49,16 @@ def expected_saturating_cost(mean: Tensor, cov: Tensor, target: Tensor, weight: 
     return cost
 
 
-def squash_moments(mean: Tensor, cov: Tensor, limit: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Moments of ``limit * sin(u / limit)`` for ``u ~ N(mean, cov)`` (PILCO's gSin).
+def clip_moments(mean: Tensor, cov: Tensor, limit: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Moments of ``clip(u, -limit, limit)`` for ``u ~ N(mean, cov)``: the plant's saturation.
 
-    The sine keeps commands in ``[-limit, limit]`` and is close to the identity for
-    ``|u| << limit``; its Gaussian moments are exact.
+    With ``u_i = m_i + s_i z``, ``clip(u_i) - m_i = s_i clip(z, a_i, b_i)`` for
+    ``a_i = (-l_i - m_i) / s_i``, ``b_i = (l_i - m_i) / s_i``, whose moments are closed forms
+    in the standard normal's ``Phi`` and ``phi``: the means and variances are exact. By
+    Stein's lemma ``Cov(x, clip(u)) = Cov(x, u) C`` exactly for any ``x`` jointly Gaussian
+    with ``u``, ``C = diag(P(|u_i| < l_i))``. Between two clipped commands the covariance is
+    ``C_i Cov(u_i, u_j) C_j`` (exact when neither saturates, an approximation otherwise; the
+    matrix stays positive semi-definite since ``Var(clip u_i) >= C_i^2 Var(u_i)``).
 
     Args:
         mean: ``(Du,)``.
@@ -57,21 +66,20 @@ def squash_moments(mean: Tensor, cov: Tensor, limit: Tensor) -> tuple[Tensor, Te
         limit: ``(Du,)``.
 
     Returns:
-        Mean ``(Du,)``, covariance ``(Du, Du)`` of the squashed command, and the expected
-        Jacobian ``C = E[d squashed / d u]`` ``(Du, Du)``: the cross-covariance of any
-        ``x`` jointly Gaussian with ``u`` and the squashed command is ``Cov(x, u) C``.
+        Mean ``(Du,)``, covariance ``(Du, Du)`` of the clipped command, and ``C`` ``(Du, Du)``.
     """
-    m = mean / limit
-    s = cov / (limit[:, None] * limit[None, :])
-    var = torch.diagonal(s)
-    decay = torch.exp(-var / 2)
-    out_mean = limit * decay * torch.sin(m)
-    # E[sin a sin b] = (E cos(a - b) - E cos(a + b)) / 2 for jointly Gaussian a, b
-    vi, vj = var[:, None], var[None, :]
-    lq = torch.exp(-(vi + vj - 2 * s) / 2) * torch.cos(m[:, None] - m[None, :])
-    lp = torch.exp(-(vi + vj + 2 * s) / 2) * torch.cos(m[:, None] + m[None, :])
-    second = (lq - lp) / 2
-    out_cov = limit[:, None] * limit[None, :] * second - out_mean[:, None] * out_mean[None, :]
-    # Cov(u_i, limit_j sin(u_j/limit_j)) = cov_ij * decay_j cos(m_j) (Stein's lemma)
-    factor = torch.diag(decay * torch.cos(m))
+    var = torch.diagonal(cov)
+    # a floor far below any command's resolution keeps a deterministic command finite
+    sd = torch.sqrt(var.clamp_min(0.0) + (1e-12 * limit) ** 2)
+    a, b = (-limit - mean) / sd, (limit - mean) / sd
+    below, above = torch.special.ndtr(a), torch.special.ndtr(-b)
+    pdf_a, pdf_b = torch.exp(-a * a / 2) / _SQRT_2PI, torch.exp(-b * b / 2) / _SQRT_2PI
+    inside = 1 - below - above
+    z_mean = a * below + b * above + pdf_a - pdf_b  # E[clip(z, a, b)]
+    z_square = a * a * below + b * b * above + inside + a * pdf_a - b * pdf_b
+    out_mean = mean + sd * z_mean
+    out_var = sd * sd * (z_square - z_mean * z_mean).clamp_min(0.0)
+    factor = torch.diag(inside)
+    out_cov = factor @ cov @ factor
+    out_cov = out_cov - torch.diag(out_cov.diagonal()) + torch.diag(out_var)
     return out_mean, out_cov, factor

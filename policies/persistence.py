@@ -87,13 +87,13 @@ class SavedPolicy:
     dt: float
     error_index: tuple[int, ...]
     limit: NDArray[np.float64]
-    """Command limits of the sine squashing."""
+    """Command limits (the plant clips to them)."""
 
     def controller(self) -> PIDController:
         return PIDController(self.structure, self.theta, self.dt, self.error_index)
 
     def commands(self, y: NDArray[np.float64], goal: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Squashed commands ``(T, Du)`` of a fresh controller fed measurements ``(T, Dy)``
+        """Clipped commands ``(T, Du)`` of a fresh controller fed measurements ``(T, Dy)``
         and goals ``(T, De)``, one row per controller period."""
         controller = PIDController(
             self.structure,
@@ -104,7 +104,7 @@ class SavedPolicy:
         )
         return np.array(
             [
-                self.limit * np.sin(controller(k * self.dt, row) / self.limit)
+                np.clip(controller(k * self.dt, row), -self.limit, self.limit)
                 for k, row in enumerate(y)
             ]
         )

@@ -12,8 +12,8 @@ The controller runs every ``hold`` plant periods (the model's period, 25 Hz on
 closes the loop and is what the model learns from. That is the thesis' down-sampling with a
 low-pass filter, done causally so the controller sees what the model predicts; it halves the
 sensor noise, which in the NARX regressors biased the fitted closed-loop damping (on the
-last sample alone, 1 of 5 benchmark seeds balanced; noise-free, 2 of 2). Commands are
-squashed by ``limit * sin(u / limit)`` on the plant exactly as in the prediction.
+last sample alone, 1 of 5 benchmark seeds balanced; noise-free, 2 of 2). The plant clips
+commands to its limits, and the prediction propagates that clip.
 """
 
 from __future__ import annotations
@@ -281,18 +281,6 @@ def optimize_gains(
     return best[0], best[1], None
 
 
-def squashed(
-    controller: PIDController, limit: NDArray[np.float64]
-) -> Callable[..., NDArray[np.float64]]:
-    """The controller with the prediction's sine squashing."""
-
-    def command(t: float, y: NDArray[np.float64]) -> NDArray[np.float64]:
-        out: NDArray[np.float64] = limit * np.sin(controller(t, y) / limit)
-        return out
-
-    return command
-
-
 def rollout_cost(rollout: Rollout, config: PilcoPidConfig, steps: int) -> float:
     """Mean cost per step of eq. 55 over ``steps`` controller steps (a fall costs 1 after)."""
     y = torch.as_tensor(rollout.y[1:, list(config.error_index)])
@@ -379,7 +367,7 @@ def run_pilco_pid(
         with torch.no_grad():
             prediction = predict(setup, gains, *start[:2], goal, start[2])
         controller = PIDController(config.structure, gains.numpy(), held.dt, config.error_index)
-        rollout = run_episode(held, squashed(controller, held.command_limit))
+        rollout = run_episode(held, controller)  # the plant clips
         result.rollouts.append(rollout)
         iteration = Iteration(
             theta=gains.tolist(),

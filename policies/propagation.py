@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from policies.cost import expected_saturating_cost, squash_moments
+from policies.cost import clip_moments, expected_saturating_cost
 from policies.pid import PIDStructure
 from sysid.gp import GPPosterior, MomentMatcher
 
@@ -104,8 +104,8 @@ def predict(
         y_window: the last ``L_y`` measured outputs, newest first, ``(L_y, Dy)``.
         u_window: the last ``L_u - 1`` commands, newest first, ``(L_u - 1, Du)``.
         goal: desired controlled outputs per step, ``(H, De)`` (``goal[0]`` now).
-        window_var: variance of the measured outputs in the window, ``(Dy,)`` (default: the
-            sensor noise).
+        window_var: variance of the start ``y_0``, ``(Dy,)``, one draw shared by every lag of
+            the window (default: the sensor noise).
         max_var: a state variance beyond which the prediction counts as lost: later steps
             cost 1 and their moments are reported as ``inf``.
 
@@ -125,11 +125,15 @@ def predict(
     n = ny + nu + 2 * de
     f64 = torch.float64
     var = setup.noise if window_var is None else window_var
-    # s_0: eq. 45, e_{-1} = e_0 (no derivative kick), I_{-1} = 0
+    # s_0 is linear in one draw of the start y_0 ~ N(y_window[0], diag(var)): the plant starts
+    # at rest, so every lag of the window is that draw (fully correlated), the past commands
+    # are zero, and eq. 45's memory e_{-1} = g_0 - P y_0 (no derivative kick), I_{-1} = 0
+    start = torch.zeros(n, dy, dtype=f64)
+    start[:ny] = torch.eye(dy, dtype=f64).repeat(ly, 1)
+    start[ny + nu : ny + nu + de] = -torch.eye(dy, dtype=f64)[list(setup.error_index)]
     e0 = goal[0] - y_window[0, list(setup.error_index)]
     mean = torch.cat([y_window.reshape(-1), u_window.reshape(-1), e0, torch.zeros(de, dtype=f64)])
-    cov = torch.zeros(n, n, dtype=f64)
-    cov[:ny, :ny] = torch.diag(var.repeat(ly))
+    cov = start @ torch.diag(var) @ start.T
     gains = setup.structure.gain_matrix(theta)
     # the current error's dependence on s: e_t = g_t - P s
     error_rows = _selection(list(setup.error_index), n)
@@ -152,7 +156,7 @@ def predict(
         g_lin = gains @ a_rows  # (Du, n)
         pre_mean = g_lin @ mean + gains @ a_const
         pre_cov = g_lin @ cov @ g_lin.T
-        u_mean, u_cov, jac = squash_moments(pre_mean, pre_cov, setup.limit)
+        u_mean, u_cov, jac = clip_moments(pre_mean, pre_cov, setup.limit)
         su = cov @ g_lin.T @ jac  # Cov(s, u)
         joint_mean = torch.cat([mean, u_mean])
         joint_cov = torch.cat([torch.cat([cov, su], 1), torch.cat([su.T, u_cov], 1)])

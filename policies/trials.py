@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from policies.pid import PIDController, PIDStructure
-from policies.pilco_pid import HeldPlant, squashed
+from policies.pilco_pid import HeldPlant
 from policies.plants.base import Rollout, run_episode
 from policies.plants.cartpole_lag import CartpoleLag
 
@@ -30,12 +30,11 @@ def _run(
 ) -> TrialResult:  # fmt: skip
     held = HeldPlant(plant, hold)
     controller = PIDController(structure, theta, held.dt, (0, 1), goal=goal)
-    command = squashed(controller, held.command_limit)
 
     def with_push(t: float, y: NDArray[np.float64]) -> NDArray[np.float64]:
         if push_at is not None and abs(t - push_at) < held.dt / 2:
             plant.push(push)
-        return command(t, y)
+        return controller(t, y)  # the plant clips
 
     rollout = run_episode(held, with_push, seconds=seconds, initial_state=np.zeros(4))
     desired = np.array([controller.desired(t) for t in rollout.t])

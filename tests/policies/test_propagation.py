@@ -64,7 +64,7 @@ def test_without_uncertainty_the_moments_follow_the_deterministic_loop() -> None
         e = goal[t] - ys[-1]
         integral = integral + 0.04 * e
         u = k @ torch.cat([e, integral, (e - previous) / 0.04])
-        u = 3.0 * torch.sin(u / 3.0)
+        u = u.clamp(-3.0, 3.0)
         previous = e
         x = torch.cat([ys[-1], ys[-2], u, us[-1]])[None]
         with torch.no_grad():
@@ -115,3 +115,126 @@ def test_a_diverging_prediction_costs_one_instead_of_nan() -> None:
     assert torch.isinf(out.y_mean[-1]).all()  # reported lost, not NaN
     out.cost.sum().backward()
     assert theta.grad is not None and torch.isfinite(theta.grad).all()
+
+
+# --- against Monte Carlo rollouts of a learned cartpole-lag model under a fixed controller ---
+
+GAINS = torch.tensor([-1.5, 0.0, -0.4, -21.0, -2.5], dtype=F64)  # near the benchmark's
+
+
+@pytest.fixture(scope="module")
+def cartpole_model() -> tuple[ClosedLoopSetup, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """A GP-NARX fitted, as PILCO-PID fits it, on four white-noise rollouts of the plant."""
+    from policies.pilco_pid import HeldPlant, _start, closed_loop_setup, default_config
+    from policies.pilco_pid import fit_dynamics
+    from policies.plants import make_plant
+    from policies.plants.base import run_episode
+
+    config = dataclasses.replace(default_config("cartpole-lag", seed=3), num_inducing=50,
+                                 gp_steps=40)  # fmt: skip
+    held = HeldPlant(make_plant("cartpole-lag", seed=3), config.hold)
+    rng = np.random.default_rng(3)
+    rollouts = [run_episode(held, lambda t, y: rng.normal(0.0, 1.0, 1)) for _ in range(4)]
+    model = fit_dynamics(rollouts, config)
+    return closed_loop_setup(model, held, config), _start(rollouts, config)
+
+
+def _monte_carlo(
+    setup: ClosedLoopSetup, theta: torch.Tensor, start: tuple[torch.Tensor, ...],
+    goal: torch.Tensor, samples: int, seed: int,
+) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """The loop the plant runs, on the learned model: one start draw ``y_0`` seen by every
+    lag, the PID of eq. 32 with ``e_{-1} = e_0``, the plant's clip, and each step's change
+    ``W r + b + f(r)`` with ``f(r)`` drawn from the GP's predictive, plus sensor noise.
+
+    Returns:
+        Outputs ``(N, H + 1, Dy)`` and commands ``(N, H, Du)``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    y_window, u_window, var = start
+    ly, dy = y_window.shape
+    index = list(setup.error_index)
+    y0 = y_window[0] + var.sqrt() * torch.randn(samples, dy, generator=g, dtype=F64)
+    ys = [y0] * ly  # newest last
+    us = [u_window[k].expand(samples, -1) for k in reversed(range(u_window.shape[0]))]
+    gains = setup.structure.gain_matrix(theta)
+    previous, integral = goal[0] - y0[:, index], torch.zeros(samples, len(index), dtype=F64)
+    commands = []
+    for t in range(goal.shape[0]):
+        error = goal[t] - ys[-1][:, index]
+        integral = integral + setup.dt * error
+        pid = torch.cat([error, integral, (error - previous) / setup.dt], 1)
+        previous = error
+        u = torch.minimum(torch.maximum(pid @ gains.T, -setup.limit), setup.limit)
+        commands.append(u)
+        us.append(u)
+        r = torch.cat(ys[::-1][:ly] + us[::-1][: setup.history_u], 1)
+        mean, f_var = setup.posterior.predict(r)
+        change = r @ setup.linear.T + setup.bias + mean  # type: ignore[union-attr]
+        change = change + f_var.sqrt() * torch.randn(samples, dy, generator=g, dtype=F64)
+        noise = setup.noise.sqrt() * torch.randn(samples, dy, generator=g, dtype=F64)
+        ys.append(ys[-1] + change + noise)
+    return torch.stack(ys[ly - 1 :], 1), torch.stack(commands, 1)
+
+
+def _standard_errors(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Standard errors of the sample mean and the sample variance along dim 0."""
+    n = x.shape[0]
+    centred = x - x.mean(0)
+    fourth = (centred**4).mean(0)
+    return x.std(0) / n**0.5, ((fourth - x.var(0) ** 2) / n).sqrt()
+
+
+def test_the_first_command_and_step_are_exact(cartpole_model) -> None:  # type: ignore[no-untyped-def]
+    """The first command is linear in the start draw (no derivative kick: e_{-1} = e_0 moves
+    with y_0) and the first GP step is moment matched exactly, so both agree with Monte Carlo
+    to its sampling error. With e_{-1} fixed at its mean the first command's variance came
+    out about 10 times too large, and with independent lags the first step's was wrong too
+    (both checked to fail)."""
+    setup, start = cartpole_model
+    goal = torch.zeros(1, 2, dtype=F64)
+    out = predict(setup, GAINS, start[0], start[1], goal, start[2])
+    y, u = _monte_carlo(setup, GAINS, start, goal, 200_000, seed=0)
+    for sample, mean, var in ((u[:, 0], out.u_mean[0], out.u_var[0]),
+                              (y[:, 1], out.y_mean[1], out.y_var[1])):  # fmt: skip
+        se_mean, se_var = _standard_errors(sample)
+        assert torch.all((sample.mean(0) - mean).abs() < 4 * se_mean)
+        assert torch.all((sample.var(0) - var).abs() < 4 * se_var)
+
+
+def test_a_clipped_first_command_is_exact(cartpole_model) -> None:  # type: ignore[no-untyped-def]
+    """Three times the gains from a start four times as wide: the plant's clip at 3 m/s^2
+    bites on over half of the draws, and the first command's moments are still those of the
+    clipped Gaussian."""
+    setup, (y_window, u_window, var) = cartpole_model
+    start = (y_window, u_window, 16 * var)
+    goal = torch.zeros(1, 2, dtype=F64)
+    out = predict(setup, 3 * GAINS, start[0], start[1], goal, start[2])
+    _, u = _monte_carlo(setup, 3 * GAINS, start, goal, 200_000, seed=1)
+    assert float((u.abs() >= 3.0 - 1e-9).double().mean()) > 0.5
+    se_mean, se_var = _standard_errors(u[:, 0])
+    assert torch.all((u[:, 0].mean(0) - out.u_mean[0]).abs() < 4 * se_mean)
+    assert torch.all((u[:, 0].var(0) - out.u_var[0]).abs() < 4 * se_var)
+
+
+@pytest.mark.parametrize(
+    ("scale", "mean_tolerance", "sd_tolerance"), [(1.0, 0.05, 0.15), (3.0, 0.2, 0.6)]
+)
+def test_the_closed_loop_follows_monte_carlo_over_ten_steps(  # type: ignore[no-untyped-def]
+    cartpole_model, scale: float, mean_tolerance: float, sd_tolerance: float
+) -> None:
+    """Beyond the first step moment matching is an approximation. Over 10 steps (0.4 s) under
+    gains near the benchmark's, the means agree within 0.05 predicted standard deviations and
+    the standard deviations within 15 % (measured: 0.009 and 9 %). With three times the gains
+    the clip bites on a third of the commands, the loop is far from Gaussian, and the spread
+    is underestimated (measured: means within 0.12 sd, Monte Carlo sd up to 1.44 times the
+    predicted)."""
+    setup, start = cartpole_model
+    goal = torch.zeros(10, 2, dtype=F64)
+    out = predict(setup, scale * GAINS, start[0], start[1], goal, start[2])
+    y, _ = _monte_carlo(setup, scale * GAINS, start, goal, 50_000, seed=2)
+    sd = out.y_var.sqrt()
+    error = (y.mean(0) - out.y_mean).abs()
+    assert torch.all(error < mean_tolerance * sd + 4 * y.std(0) / 50_000**0.5)
+    ratio = y[:, 1:].std(0) / sd[1:]
+    assert torch.all((ratio - 1).abs() < sd_tolerance)

@@ -11,11 +11,12 @@ from policies.trials import impulse_trial, largest_push, tracking_trial
 
 pytestmark = pytest.mark.mujoco
 
-# (Kp_x, Ki_x, Kd_x, Kp_theta, Kd_theta) of a discrete LQR on the linearized cart-pole with
-# the 40 ms lag (state x, theta, x', theta', a; Q = diag(25, 2500, 0.1, 0.1, 0.01),
-# R = 12.5), 25 Hz; R = 6.25 (-1.51, -2.75, -39.07, -7.27) is too stiff for the 15 ms the
-# interval-averaged measurement adds and falls after a 0.5 rad/s push
-LQR = np.array([-1.09, 0.0, -2.1, -34.1, -6.52])
+# (Kp_x, Ki_x, Kd_x, Kp_theta, Kd_theta): 0.8 times a discrete LQR on the linearized cart-pole
+# with the 40 ms lag (state x, theta, x', theta', a; Q = diag(25, 2500, 0.1, 0.1, 0.01),
+# R = 12.5), 25 Hz. The full LQR gains (-1.09, 0, -2.1, -34.1, -6.52) saturate the plant's
+# clip at 3 m/s^2 11 % of the time after a 0.5 rad/s push and then ring at 1.3 deg RMS;
+# R = 6.25 (-1.51, -2.75, -39.07, -7.27) is stiffer still
+LQR = 0.8 * np.array([-1.09, 0.0, -2.1, -34.1, -6.52])
 
 
 def test_an_impulse_on_the_pole_is_rejected() -> None:
