@@ -33,7 +33,6 @@ from policies.persistence import (
     save_policy,
 )
 from policies.plants.base import Plant
-from sysid.simulate import regressors
 
 COST_TAG = "experienced_cost"
 
@@ -81,13 +80,10 @@ def dynamics_predictor(folder: str) -> Callable[[pd.DataFrame], pd.DataFrame]:
         hy, hu = layout["history_y"], layout["history_u"]
         lag = max(hy, hu)
         # regressors predict y_t from rows < t: append a dummy row to predict after the last
-        x, _ = regressors(torch.cat([u, u[-1:]]), torch.cat([y, y[-1:]]), hu, hy)
-        model = saved.model
         with torch.no_grad():
-            mean, var = model.posterior.predict(x)
+            one_step = saved.model.predict_one_step(torch.cat([u, u[-1:]]), torch.cat([y, y[-1:]]))
         dy = y.shape[1]
-        mean = x[:, :dy] + x @ model.linear.T + model.bias + mean
-        std = (var + model.posterior.noise).sqrt()
+        mean, std = one_step.mean, one_step.var.sqrt()
         pad = np.full((lag - 1, dy), np.nan)
         columns = {
             f"mean.{c}": np.concatenate([pad[:, k], mean[:, k].numpy()])

@@ -15,8 +15,8 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from policies.pid import PIDController, PIDStructure
-from policies.pilco_pid import DynamicsModel
 from sysid.gp import GPPosterior
+from sysid.narx import GPNARX
 from sysid.persistence import write_folder
 
 DYNAMICS_FORMAT = "deft-pilco-dynamics/1"
@@ -37,7 +37,8 @@ def _read_spec(path: Path, expected: str) -> dict[str, Any]:
 class SavedDynamics:
     """A dynamics model with the layout it was trained for."""
 
-    model: DynamicsModel
+    model: GPNARX
+    """PILCO-PID's GP-NARX (:func:`policies.pilco_pid.dynamics_model`), fitted."""
     layout: dict[str, Any]
     """``plant``, ``history_y``, ``history_u``, ``hold``, ``dt``, ``rollouts_dataset``."""
 
@@ -48,15 +49,12 @@ def save_dynamics(saved: SavedDynamics, directory: str | Path) -> Path:
     def write(tmp: Path) -> None:
         # packed copies: safetensors refuses strided views (a row of a column-major solution)
         tensors = {
-            f"posterior.{k}": getattr(saved.model.posterior, k).detach().clone().contiguous()
-            for k in GPPosterior.__dataclass_fields__
-        }
-        tensors |= {
-            "linear": saved.model.linear.detach().clone().contiguous(),
-            "bias": saved.model.bias.detach().clone().contiguous(),
+            (k if k in ("linear", "bias") else f"posterior.{k}"): v.detach().clone().contiguous()
+            for k, v in saved.model.state_tensors().items()
         }
         save_file(tensors, str(tmp / "weights.safetensors"))
-        spec = {"format": DYNAMICS_FORMAT, "layout": saved.layout, "jitter": saved.model.jitter}
+        spec = {"format": DYNAMICS_FORMAT, "layout": saved.layout,
+                "jitter": saved.model.last_jitter}  # fmt: skip
         (tmp / "spec.json").write_text(json.dumps(spec, indent=2))
 
     return write_folder(Path(directory), write)
@@ -69,10 +67,12 @@ def load_dynamics(directory: str | Path) -> SavedDynamics:
     weights = directory / "weights.safetensors"
     try:
         tensors = load_file(str(weights))
-        posterior = GPPosterior(
-            **{k: tensors[f"posterior.{k}"] for k in GPPosterior.__dataclass_fields__}
-        )
-        model = DynamicsModel(posterior, tensors["linear"], tensors["bias"], spec["jitter"])
+        layout = spec["layout"]
+        model = GPNARX(layout["history_u"], layout["history_y"], target="change", linear=True,
+                       standardize=True)  # fmt: skip
+        state = {k: tensors[f"posterior.{k}"] for k in GPPosterior.__dataclass_fields__}
+        model.load_state_tensors(state | {k: tensors[k] for k in ("linear", "bias")}, 0, 0)
+        model.last_jitter = spec["jitter"]
     except (OSError, SafetensorError, KeyError) as error:
         raise ValueError(f"{weights}: unreadable weights: {error}") from error
     return SavedDynamics(model, spec["layout"])

@@ -31,8 +31,7 @@ from policies.cost import saturating_cost
 from policies.pid import PIDController, PIDStructure
 from policies.plants.base import Plant, Rollout, Signal, run_episode
 from policies.propagation import ClosedLoopPrediction, ClosedLoopSetup, predict
-from sysid.gp import GPPosterior, SparseGP
-from sysid.simulate import regressors
+from sysid.narx import GPNARX
 
 F64 = torch.float64
 
@@ -106,21 +105,6 @@ class HeldPlant:
         return np.mean(measured, axis=0), stop
 
 
-@dataclass(frozen=True)
-class DynamicsModel:
-    """The change ``y_{t+1} - y_t = W r + b + f(r)``: least squares plus a GP on its residual."""
-
-    posterior: GPPosterior
-    linear: Tensor
-    """``W``, ``(Dy, D)``."""
-    bias: Tensor
-    """``b``, ``(Dy,)``."""
-    jitter: float
-    """Relative jitter the GP's factorization needed."""
-    note: str | None = None
-    """The GP training's :attr:`SparseGP.fit_note` (non-finite evaluations, restarts), if any."""
-
-
 @dataclass
 class Iteration:
     """One policy iteration."""
@@ -137,10 +121,10 @@ class Iteration:
     rollout: Rollout
     jitter: float
     """Relative jitter the GP's factorization needed (reported, never silent)."""
-    model: DynamicsModel
+    model: GPNARX
     """The dynamics model the gains were optimized on."""
     note: str | None = None
-    """The model training's restarts (:attr:`DynamicsModel.note`) and why the policy search
+    """The model training's restarts (:attr:`GPNARX.fit_note`) and why the policy search
     stopped early (a non-finite cost, say), if either happened."""
 
 
@@ -160,52 +144,36 @@ class PilcoPidResult:
         return bool(self.iterations) and self.iterations[-1].success
 
 
-def fit_dynamics(rollouts: list[Rollout], config: PilcoPidConfig) -> DynamicsModel:
-    """GP-NARX on output differences from every rollout, in physical units.
-
-    The linear part first: an SE GP with zero mean explains the near-linear bulk of the
-    dynamics poorly and then calls the small effect of a command on the next change noise
-    (it gave commands lengthscales of 30 standard deviations on cartpole-lag)."""
-    pairs = [
-        regressors(torch.as_tensor(r.u), torch.as_tensor(r.y), config.history_u, config.history_y)
+def fit_dynamics(rollouts: list[Rollout], config: PilcoPidConfig) -> GPNARX:
+    """GP-NARX on output differences from every rollout, in physical units: a least-squares
+    linear part, the GP on its residual (standardized inside), PILCO's curbs."""
+    recordings = [
+        (torch.as_tensor(r.u), torch.as_tensor(r.y))
         for r in rollouts
         if len(r.t) > max(config.history_u, config.history_y)
     ]
-    if not pairs:
+    if not recordings:
         raise ValueError("no rollout is longer than the model's history")
-    x = torch.cat([p[0] for p in pairs])
-    dy = rollouts[0].y.shape[1]
-    change = torch.cat([p[1] for p in pairs]) - x[:, :dy]
-    design = torch.cat([x, torch.ones(x.shape[0], 1, dtype=F64)], 1)
-    ridge = 1e-8 * x.shape[0] * torch.eye(design.shape[1], dtype=F64)
-    coef = torch.linalg.solve(design.T @ design + ridge, design.T @ change)  # (D + 1, Dy)
-    delta = change - design @ coef
-    x_scale = x.std(0).clamp_min(1e-9)
-    d_scale = delta.std(0).clamp_min(1e-9)
-    xs, ds = x / x_scale, delta / d_scale
-    generator = torch.Generator().manual_seed(config.seed)
-    chosen = torch.randperm(xs.shape[0], generator=generator)[: config.num_inducing]
-    gp = SparseGP(xs[chosen].clone(), dy, noise=0.1, lengthscale=1.0)
-    gp.fit(xs, ds, num_steps=config.gp_steps, snr_max=500.0, lengthscale_max=100.0)
-    with torch.no_grad():
-        posterior = gp.posterior(xs, ds).detached()
-    return DynamicsModel(
-        posterior.rescaled(x_scale, d_scale),
-        coef[:-1].T.contiguous(),
-        coef[-1],
-        gp.last_jitter,
-        gp.fit_note,
-    )
+    model = dynamics_model(config)
+    model.fit(recordings)
+    return model
 
 
-def closed_loop_setup(
-    model: DynamicsModel, plant: HeldPlant, config: PilcoPidConfig
-) -> ClosedLoopSetup:
+def dynamics_model(config: PilcoPidConfig) -> GPNARX:
+    """The untrained GP-NARX of :func:`fit_dynamics` (also what a saved one is loaded into)."""
+    return GPNARX(
+        config.history_u, config.history_y, num_inducing=config.num_inducing,
+        num_steps=config.gp_steps, snr_max=500.0, lengthscale_max=100.0, target="change",
+        linear=True, standardize=True, seed=config.seed,
+    )  # fmt: skip
+
+
+def closed_loop_setup(model: GPNARX, plant: HeldPlant, config: PilcoPidConfig) -> ClosedLoopSetup:
+    if model.posterior is None:
+        raise RuntimeError("closed_loop_setup before the model is fitted")
     return ClosedLoopSetup(
-        posterior=model.posterior,
+        step=model.step(),
         noise=model.posterior.noise,
-        linear=model.linear,
-        bias=model.bias,
         history_y=config.history_y,
         history_u=config.history_u,
         structure=config.structure,
@@ -335,7 +303,7 @@ def run_pilco_pid(
     *,
     theta: NDArray[np.float64] | None = None,
     rollouts: list[Rollout] | None = None,
-    model: DynamicsModel | None = None,
+    model: GPNARX | None = None,
     callback: Callable[[int, Iteration], None] | None = None,
 ) -> PilcoPidResult:
     """Alg. 2 from zero gains (or ``theta``), starting with random rollouts unless earlier
@@ -377,9 +345,9 @@ def run_pilco_pid(
             success=succeeded(rollout, config, goal[-1].numpy()),
             prediction=prediction,
             rollout=rollout,
-            jitter=model.jitter,
+            jitter=model.last_jitter,
             model=model,
-            note="; ".join(n for n in (model.note, note) if n) or None,
+            note="; ".join(n for n in (model.fit_note, note) if n) or None,
         )
         result.iterations.append(iteration)
         if callback is not None:

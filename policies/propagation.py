@@ -13,9 +13,10 @@ the moment-matching gain ``V`` (``Cov[w, y] = Cov[w, r] V``) without approximati
 moment matching itself. The expected saturating cost (eq. 55) of ``(e_{t+1}, u_t)`` is summed
 along the horizon. Everything is differentiable in the gains.
 
-The model of the change ``y_{t+1} - y_t`` (thesis Sec. 4.3.1, "GP setup") is an optional
-linear part ``W r + b`` plus the GP: at a Gaussian regressor both have exact moments and the
-linear part's covariances with everything follow from the same joint.
+The model is any one-step model in gain form (:data:`sysid.simulate.Step`), PILCO-PID's the
+GP-NARX of :class:`sysid.narx.GPNARX` on the change ``y_{t+1} - y_t`` with a linear part
+(thesis Sec. 4.3.1, "GP setup"): its moments at a Gaussian regressor are exact, and its gain
+gives the next output's covariance with the whole closed-loop state.
 
 Shapes: ``Dy`` outputs, ``Du`` commands, ``De`` controlled outputs (``error_index``),
 ``H`` horizon steps.
@@ -30,15 +31,16 @@ from torch import Tensor
 
 from policies.cost import clip_moments, expected_saturating_cost
 from policies.pid import PIDStructure
-from sysid.gp import GPPosterior, MomentMatcher
+from sysid.simulate import Step
 
 
 @dataclass(frozen=True)
 class ClosedLoopSetup:
     """Everything but the gains: model, NARX layout, PID structure, goal and cost."""
 
-    posterior: GPPosterior
-    """GP on the regressor ``(y_t..y_{t-L_y+1}, u_t..u_{t-L_u+1})`` for ``y_{t+1} - y_t``."""
+    step: Step
+    """The model's one-step moments of ``y_{t+1}`` at the regressor
+    ``(y_t..y_{t-L_y+1}, u_t..u_{t-L_u+1})`` (for example :meth:`sysid.narx.GPNARX.step`)."""
     noise: Tensor
     """Observation noise variances of the measured outputs, ``(Dy,)``."""
     history_y: int
@@ -53,10 +55,6 @@ class ClosedLoopSetup:
     """``Q`` on the errors, ``(De, De)``."""
     command_weight: Tensor
     """``R`` on the commands, ``(Du, Du)``."""
-    linear: Tensor | None = None
-    """``W`` of a linear part ``W r + b`` of the change, ``(Dy, D)`` (``None``: none)."""
-    bias: Tensor | None = None
-    """``b``, ``(Dy,)``."""
 
     @property
     def output_dim(self) -> int:
@@ -145,7 +143,6 @@ def predict(
     )
     cost_weight = torch.block_diag(setup.error_weight, setup.command_weight)  # type: ignore[no-untyped-call]
     y_means, y_vars, u_means, u_vars, costs = [mean[:dy]], [cov.diagonal()[:dy]], [], [], []
-    matcher = MomentMatcher(setup.posterior)
     for t in range(goal.shape[0]):
         g = goal[t]
         # PID inputs (e, I, D) = A s + a (eqs. 35-37)
@@ -161,19 +158,10 @@ def predict(
         joint_mean = torch.cat([mean, u_mean])
         joint_cov = torch.cat([torch.cat([cov, su], 1), torch.cat([su.T, u_cov], 1)])
         r_mean, r_cov = regressor @ joint_mean, regressor @ joint_cov @ regressor.T
-        mm = matcher(r_mean[None], (r_cov + r_cov.T)[None] / 2)
-        cross = joint_cov @ regressor.T @ mm.input_gain[0]  # Cov((s, u), delta)
-        # y_{t+1} = y_t + W r + b + f(r) + noise: y_t is the linear map of the joint
-        y_t = torch.zeros(dy, n + du, dtype=f64)
-        y_t[:, :dy] = torch.eye(dy, dtype=f64)
-        if setup.linear is not None:
-            y_t = y_t + setup.linear @ regressor
-        cov_joint_y = joint_cov @ y_t.T + cross  # Cov((s, u), y_{t+1})
-        y_mean = y_t @ joint_mean + mm.mean[0]
-        if setup.bias is not None:
-            y_mean = y_mean + setup.bias
-        y_cov = y_t @ joint_cov @ y_t.T + cross.T @ y_t.T + y_t @ cross + mm.cov[0]
-        y_cov = (y_cov + y_cov.T) / 2 + torch.diag(setup.noise)
+        next_mean, next_cov, gain = setup.step(r_mean[None], (r_cov + r_cov.T)[None] / 2)
+        cov_joint_y = joint_cov @ regressor.T @ gain[0]  # Cov((s, u), y_{t+1})
+        y_mean = next_mean[0]
+        y_cov = (next_cov[0] + next_cov[0].T) / 2 + torch.diag(setup.noise)
         # the full joint (s, u_t, y_{t+1}) and the next state from it
         full_mean = torch.cat([joint_mean, y_mean])
         full_cov = torch.cat(

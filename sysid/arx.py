@@ -80,7 +80,7 @@ class ARX:
             # exactly symmetric: free_simulation mirrors the window covariance's blocks, and
             # a round-off asymmetry in A^T Sigma A (Dy > 1) grows ~1.6x a step on jackal
             out = a.T @ cov @ a
-            return mean @ a + b, 0.5 * (out + out.mT), cov @ a
+            return mean @ a + b, 0.5 * (out + out.mT), a.expand(mean.shape[0], -1, -1)
 
         return free_simulation(
             step,

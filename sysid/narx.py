@@ -19,14 +19,12 @@ setting tried reached furnace's bound.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import torch
 from torch import Tensor
 
 from sysid.gp import GPPosterior, MomentMatcher, SparseGP
 from sysid.gp.sparse import Callback
-from sysid.simulate import Predictive, Recording, free_simulation, regressors
+from sysid.simulate import Predictive, Recording, Step, free_simulation, regressors
 
 
 def stack_regressors(
@@ -37,14 +35,24 @@ def stack_regressors(
     return torch.cat([x for x, _ in pairs]), torch.cat([y for _, y in pairs])
 
 
-def gp_step(posterior: GPPosterior) -> Callable[[Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]:
-    """One-step moments of a GP for :func:`sysid.simulate.free_simulation`."""
+def gp_step(
+    posterior: GPPosterior, linear: Tensor | None = None, bias: Tensor | None = None
+) -> Step:
+    """One-step moments (module :data:`sysid.simulate.Step`) of ``y = L r + b + f(r)``: a GP
+    ``f`` and an optional linear part ``L`` ``(Dy, D)``, ``b`` ``(Dy,)``, exact at a Gaussian
+    regressor ``r``: ``Cov(w, y) = Cov(w, r) (L^T + V)`` with ``V`` the moment-matching gain."""
 
     matcher = MomentMatcher(posterior)
 
     def step(mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         mm = matcher(mean, cov)
-        return mm.mean, mm.cov, mm.input_cov
+        if linear is None:
+            return mm.mean, mm.cov, mm.input_gain
+        lin_cov = linear @ cov  # (B, Dy, D)
+        mixed = lin_cov @ mm.input_gain  # Cov(L r, f)
+        out_cov = lin_cov @ linear.T + mixed + mixed.mT + mm.cov
+        out_mean = mean @ linear.T + mm.mean + (0.0 if bias is None else bias)
+        return out_mean, out_cov, linear.T + mm.input_gain
 
     return step
 
@@ -60,6 +68,13 @@ class GPNARX:
         snr_max: PILCO's signal-to-noise curb (``None``: plain maximum likelihood).
         lengthscale_max: the lengthscale curb relative to the input spread (``None``: off).
         jitter: base jitter on ``Kzz`` relative to the signal variance (escalated if needed).
+        target: ``output`` (the GP models ``y_t``) or ``change`` (``y_t - y_{t-1}``, PILCO's
+            setup for a controlled plant).
+        linear: a least-squares part ``W r + b`` first, the GP on its residual (an SE GP with
+            zero mean explains a near-linear plant poorly: on cartpole-lag, without it, the
+            command's lengthscales went to 30 standard deviations and its effect to noise).
+        standardize: train the GP on standardized regressors and targets and rescale its
+            posterior exactly (for recordings in physical units, as PILCO-PID's rollouts).
         seed: seeds the choice of initial inducing inputs.
     """
 
@@ -73,9 +88,21 @@ class GPNARX:
         snr_max: float | None = 500.0,
         lengthscale_max: float | None = 10.0,
         jitter: float = 1e-6,
+        target: str = "output",
+        linear: bool = False,
+        standardize: bool = False,
         seed: int = 0,
     ) -> None:
+        if target not in ("output", "change"):
+            raise ValueError(f"target '{target}' is not 'output' or 'change'")
         self.jitter = jitter
+        self.target, self.linear, self.standardize = target, linear, standardize
+        self.linear_part: Tensor | None = None
+        """``W`` ``(Dy, D)`` of the linear part, if any."""
+        self.bias: Tensor | None = None
+        """``b`` ``(Dy,)``."""
+        self.last_jitter = 0.0
+        """Relative jitter the GP's factorization needed in training (reported, never silent)."""
         self.history_u, self.history_y = history_u, history_y
         self.snr_max, self.lengthscale_max = snr_max, lengthscale_max
         self.num_inducing, self.num_steps, self.seed = num_inducing, num_steps, seed
@@ -98,36 +125,75 @@ class GPNARX:
         Inducing inputs start at a seeded random subset of the regressors.
         """
         x, y = stack_regressors(recordings, self.history_u, self.history_y)
+        dy = y.shape[1]
+        target = y - x[:, :dy] if self.target == "change" else y
+        if self.linear:
+            design = torch.cat([x, torch.ones(x.shape[0], 1, dtype=x.dtype)], 1)
+            ridge = 1e-8 * x.shape[0] * torch.eye(design.shape[1], dtype=x.dtype)
+            coef = torch.linalg.solve(design.T @ design + ridge, design.T @ target)  # (D + 1, Dy)
+            self.linear_part, self.bias = coef[:-1].T.contiguous(), coef[-1]
+            target = target - design @ coef
+        x_scale = x.std(0).clamp_min(1e-9) if self.standardize else None
+        t_scale = target.std(0).clamp_min(1e-9) if self.standardize else None
+        if x_scale is not None and t_scale is not None:
+            x, target = x / x_scale, target / t_scale
         generator = torch.Generator().manual_seed(self.seed)
         chosen = torch.randperm(x.shape[0], generator=generator)[: self.num_inducing]
         self.gp = SparseGP(
-            x[chosen].clone(), y.shape[1], noise=0.1, lengthscale=1.0, base_jitter=self.jitter
+            x[chosen].clone(), dy, noise=0.1, lengthscale=1.0, base_jitter=self.jitter
         )
         # PILCO's hyperparameter curb: FITC alone drives the noise to ~1e-5 and the
         # lengthscales of irrelevant inputs past 1e150, and free simulation then diverges
         losses = self.gp.fit(
             x,
-            y,
+            target,
             num_steps=self.num_steps,
             snr_max=self.snr_max,
             lengthscale_max=self.lengthscale_max,
             callback=callback,
         )
         with torch.no_grad():
-            self.posterior = self.gp.posterior(x, y).detached()
+            self.posterior = self.gp.posterior(x, target).detached()
+        if x_scale is not None and t_scale is not None:
+            self.posterior = self.posterior.rescaled(x_scale, t_scale)
+        self.last_jitter = self.gp.last_jitter
         return losses
+
+    def output_map(self) -> tuple[Tensor | None, Tensor | None]:
+        """The linear part of ``y_t = L r + b + f(r)`` in the regressor ``r`` ``(D,)``: ``W``
+        plus, for ``change`` targets, the selection of ``y_{t-1}``; ``(None, None)`` if none."""
+        if self.posterior is None:
+            raise RuntimeError("GPNARX.output_map before fit")
+        dim = self.posterior.inducing.shape[1]
+        dy = self.posterior.noise.shape[0]
+        linear = self.linear_part
+        if self.target == "change":
+            keep = torch.eye(dy, dim, dtype=self.posterior.noise.dtype)
+            linear = keep if linear is None else keep + linear
+        return linear, self.bias
+
+    def step(self) -> Step:
+        """The one-step moments of the whole model (:func:`gp_step` with :meth:`output_map`)."""
+        if self.posterior is None:
+            raise RuntimeError("GPNARX.step before fit")
+        return gp_step(self.posterior, *self.output_map())
 
     def state_tensors(self) -> dict[str, Tensor]:
         """What a trained model is: the fields of its :class:`GPPosterior`."""
         if self.posterior is None:
             raise RuntimeError("GPNARX.state_tensors before fit")
-        return {k: getattr(self.posterior, k) for k in GPPosterior.__dataclass_fields__}
+        tensors = {k: getattr(self.posterior, k) for k in GPPosterior.__dataclass_fields__}
+        if self.linear_part is not None and self.bias is not None:
+            tensors |= {"linear": self.linear_part, "bias": self.bias}
+        return tensors
 
     def load_state_tensors(
         self, tensors: dict[str, Tensor], input_dim: int, output_dim: int
     ) -> None:
         """Restore :meth:`state_tensors` (the dimensions follow from the shapes)."""
         self.posterior = GPPosterior(**{k: tensors[k] for k in GPPosterior.__dataclass_fields__})
+        if self.linear:
+            self.linear_part, self.bias = tensors["linear"], tensors["bias"]
 
     def simulate(
         self, u: Tensor, y_init: Tensor, *, propagation: str = "moment-matching"
@@ -147,7 +213,7 @@ class GPNARX:
         if propagation not in ("moment-matching", "mean"):
             raise ValueError(f"propagation '{propagation}' is not 'moment-matching' or 'mean'")
         return free_simulation(
-            gp_step(self.posterior),
+            self.step(),
             u,
             y_init,
             self.history_u,
@@ -163,4 +229,7 @@ class GPNARX:
             raise RuntimeError("GPNARX.predict_one_step before fit")
         x, _ = regressors(u, y, self.history_u, self.history_y)
         mean, var = self.posterior.predict(x)
+        linear, bias = self.output_map()
+        if linear is not None:
+            mean = mean + x @ linear.T + (0.0 if bias is None else bias)
         return Predictive(mean=mean, var=var + self.posterior.noise)

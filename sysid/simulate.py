@@ -14,8 +14,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-# One step: window mean (B, D) and covariance (B, D, D) -> output mean (B, Dy),
-# covariance (B, Dy, Dy) and window-output covariance (B, D, Dy).
+# One step: window mean (B, D) and covariance (B, D, D) -> output mean (B, Dy), covariance
+# (B, Dy, Dy) and gain (B, D, Dy): Cov(w, y) = Cov(w, r) gain for anything w jointly Gaussian
+# with the window r (the window's own Cov(r, y) = cov @ gain), so a closed loop that carries
+# more than the window (a controller's memory) gets its cross-covariances too.
 Step = Callable[[Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]
 
 
@@ -149,8 +151,9 @@ def free_simulation(
     feedback = torch.diag(feedback_noise)
     blind = torch.zeros_like(cov)[None]
     for t in range(lag, steps):
-        f_mean, f_cov, f_cross = step(mean[None], cov[None] if propagate_uncertainty else blind)
-        x_mean, x_cov, x_cross = f_mean[0], f_cov[0] + feedback, f_cross[0]  # x_cross: (D, Dy)
+        seen = cov[None] if propagate_uncertainty else blind
+        f_mean, f_cov, f_gain = step(mean[None], seen)
+        x_mean, x_cov, x_cross = f_mean[0], f_cov[0] + feedback, seen[0] @ f_gain[0]  # (D, Dy)
         means.append(f_mean)
         variances.append((x_cov.diagonal() + output_noise)[None])
         joint = torch.cat([torch.cat([cov, x_cross], 1), torch.cat([x_cross.T, x_cov], 1)])

@@ -1,4 +1,5 @@
-"""Closed-form saturating cost and clipped-command moments against Monte Carlo and finite differences."""
+"""Closed-form saturating cost and clipped-command moments against Monte Carlo and finite
+differences."""
 
 from __future__ import annotations
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,7 @@ from policies.persistence import (
     save_policy,
 )
 from policies.pid import cartpole_structure
-from policies.pilco_pid import DynamicsModel
+from policies.pilco_pid import default_config, dynamics_model
 from sysid.gp import GPPosterior
 
 F64 = torch.float64
@@ -50,14 +51,19 @@ def test_dynamics_round_trip_and_corrupt_files(tmp_path: Path) -> None:
     )
     # a strided view as bias: least-squares solutions come back column-major
     bias = torch.randn(2, 4, generator=g, dtype=F64)[:, 0]
-    model = DynamicsModel(posterior, torch.randn(2, 3, generator=g, dtype=F64), bias, 1e-6)
-    folder = save_dynamics(SavedDynamics(model, {"plant": "p", "history_y": 1}), tmp_path / "d")
-    loaded = load_dynamics(folder)
-    assert loaded.layout == {"plant": "p", "history_y": 1}
-    torch.testing.assert_close(loaded.model.linear, model.linear)
-    torch.testing.assert_close(loaded.model.bias, model.bias)
-    x = torch.randn(5, 3, generator=g, dtype=F64)
-    torch.testing.assert_close(loaded.model.posterior.predict(x)[0], posterior.predict(x)[0])
+    config = dataclasses.replace(default_config("cartpole-lag"), history_u=1, history_y=1)
+    model = dynamics_model(config)  # Dy = 2, Du = 1: regressors of 3
+    model.posterior, model.bias = posterior, bias
+    model.linear_part, model.last_jitter = torch.randn(2, 3, generator=g, dtype=F64), 1e-6
+    layout = {"plant": "p", "history_y": 1, "history_u": 1}
+    loaded = load_dynamics(save_dynamics(SavedDynamics(model, layout), tmp_path / "d"))
+    assert loaded.layout == layout and loaded.model.last_jitter == 1e-6
+    u = torch.randn(6, 1, generator=g, dtype=F64)
+    y = torch.randn(6, 2, generator=g, dtype=F64)
+    want, got = model.predict_one_step(u, y), loaded.model.predict_one_step(u, y)
+    torch.testing.assert_close(got.mean, want.mean, rtol=0, atol=0)
+    torch.testing.assert_close(got.var, want.var, rtol=0, atol=0)
+    folder = tmp_path / "d"
     (folder / "weights.safetensors").write_bytes(b"junk")
     with pytest.raises(ValueError, match=r"weights\.safetensors: unreadable"):
         load_dynamics(folder)

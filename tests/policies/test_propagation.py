@@ -11,6 +11,7 @@ import torch
 from policies.pid import cartpole_structure
 from policies.propagation import ClosedLoopSetup, predict
 from sysid.gp import SparseGP
+from sysid.narx import GPNARX, gp_step
 from sysid.simulate import regressors
 
 F64 = torch.float64
@@ -34,7 +35,7 @@ def _fitted_posterior(seed: int) -> tuple[torch.Tensor, object]:
 
 def _setup(noise: torch.Tensor, posterior: object) -> ClosedLoopSetup:
     return ClosedLoopSetup(
-        posterior=posterior,  # type: ignore[arg-type]
+        step=gp_step(posterior, torch.eye(2, 6, dtype=F64)),  # type: ignore[arg-type]
         noise=noise,
         history_y=2,
         history_u=2,
@@ -106,7 +107,8 @@ def test_a_diverging_prediction_costs_one_instead_of_nan() -> None:
     setup = _setup(torch.full((2,), 1e-4, dtype=F64), posterior)
     growth = torch.zeros(2, 6, dtype=F64)
     growth[:, :2] = 0.5 * torch.eye(2, dtype=F64)  # y_{t+1} = 1.5 y_t + ...: unstable
-    unstable = dataclasses.replace(setup, linear=growth)
+    step = gp_step(posterior, torch.eye(2, 6, dtype=F64) + growth)  # type: ignore[arg-type]
+    unstable = dataclasses.replace(setup, step=step)
     theta = torch.zeros(5, dtype=F64, requires_grad=True)
     y_window = torch.zeros(2, 2, dtype=F64)
     out = predict(unstable, theta, y_window, torch.zeros(1, 1, dtype=F64),
@@ -123,10 +125,15 @@ GAINS = torch.tensor([-1.5, 0.0, -0.4, -21.0, -2.5], dtype=F64)  # near the benc
 
 
 @pytest.fixture(scope="module")
-def cartpole_model() -> tuple[ClosedLoopSetup, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+def cartpole_model() -> tuple[ClosedLoopSetup, tuple[torch.Tensor, ...], GPNARX]:
     """A GP-NARX fitted, as PILCO-PID fits it, on four white-noise rollouts of the plant."""
-    from policies.pilco_pid import HeldPlant, _start, closed_loop_setup, default_config
-    from policies.pilco_pid import fit_dynamics
+    from policies.pilco_pid import (
+        HeldPlant,
+        _start,
+        closed_loop_setup,
+        default_config,
+        fit_dynamics,
+    )
     from policies.plants import make_plant
     from policies.plants.base import run_episode
 
@@ -136,16 +143,16 @@ def cartpole_model() -> tuple[ClosedLoopSetup, tuple[torch.Tensor, torch.Tensor,
     rng = np.random.default_rng(3)
     rollouts = [run_episode(held, lambda t, y: rng.normal(0.0, 1.0, 1)) for _ in range(4)]
     model = fit_dynamics(rollouts, config)
-    return closed_loop_setup(model, held, config), _start(rollouts, config)
+    return closed_loop_setup(model, held, config), _start(rollouts, config), model
 
 
 def _monte_carlo(
-    setup: ClosedLoopSetup, theta: torch.Tensor, start: tuple[torch.Tensor, ...],
+    setup: ClosedLoopSetup, model: GPNARX, theta: torch.Tensor, start: tuple[torch.Tensor, ...],
     goal: torch.Tensor, samples: int, seed: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
     """The loop the plant runs, on the learned model: one start draw ``y_0`` seen by every
-    lag, the PID of eq. 32 with ``e_{-1} = e_0``, the plant's clip, and each step's change
-    ``W r + b + f(r)`` with ``f(r)`` drawn from the GP's predictive, plus sensor noise.
+    lag, the PID of eq. 32 with ``e_{-1} = e_0``, the plant's clip, and each step's
+    ``y_t + W r + b + f(r)`` with ``f(r)`` drawn from the GP's predictive, plus sensor noise.
 
     Returns:
         Outputs ``(N, H + 1, Dy)`` and commands ``(N, H, Du)``.
@@ -158,6 +165,8 @@ def _monte_carlo(
     ys = [y0] * ly  # newest last
     us = [u_window[k].expand(samples, -1) for k in reversed(range(u_window.shape[0]))]
     gains = setup.structure.gain_matrix(theta)
+    linear, bias = model.output_map()
+    assert linear is not None and bias is not None
     previous, integral = goal[0] - y0[:, index], torch.zeros(samples, len(index), dtype=F64)
     commands = []
     for t in range(goal.shape[0]):
@@ -169,11 +178,10 @@ def _monte_carlo(
         commands.append(u)
         us.append(u)
         r = torch.cat(ys[::-1][:ly] + us[::-1][: setup.history_u], 1)
-        mean, f_var = setup.posterior.predict(r)
-        change = r @ setup.linear.T + setup.bias + mean  # type: ignore[union-attr]
-        change = change + f_var.sqrt() * torch.randn(samples, dy, generator=g, dtype=F64)
-        noise = setup.noise.sqrt() * torch.randn(samples, dy, generator=g, dtype=F64)
-        ys.append(ys[-1] + change + noise)
+        f_mean, f_var = model.posterior.predict(r)  # type: ignore[union-attr]
+        draw = f_mean + f_var.sqrt() * torch.randn(samples, dy, generator=g, dtype=F64)
+        y_next = r @ linear.T + bias + draw
+        ys.append(y_next + setup.noise.sqrt() * torch.randn(samples, dy, generator=g, dtype=F64))
     return torch.stack(ys[ly - 1 :], 1), torch.stack(commands, 1)
 
 
@@ -191,10 +199,10 @@ def test_the_first_command_and_step_are_exact(cartpole_model) -> None:  # type: 
     to its sampling error. With e_{-1} fixed at its mean the first command's variance came
     out about 10 times too large, and with independent lags the first step's was wrong too
     (both checked to fail)."""
-    setup, start = cartpole_model
+    setup, start, model = cartpole_model
     goal = torch.zeros(1, 2, dtype=F64)
     out = predict(setup, GAINS, start[0], start[1], goal, start[2])
-    y, u = _monte_carlo(setup, GAINS, start, goal, 200_000, seed=0)
+    y, u = _monte_carlo(setup, model, GAINS, start, goal, 200_000, seed=0)
     for sample, mean, var in ((u[:, 0], out.u_mean[0], out.u_var[0]),
                               (y[:, 1], out.y_mean[1], out.y_var[1])):  # fmt: skip
         se_mean, se_var = _standard_errors(sample)
@@ -206,11 +214,11 @@ def test_a_clipped_first_command_is_exact(cartpole_model) -> None:  # type: igno
     """Three times the gains from a start four times as wide: the plant's clip at 3 m/s^2
     bites on over half of the draws, and the first command's moments are still those of the
     clipped Gaussian."""
-    setup, (y_window, u_window, var) = cartpole_model
+    setup, (y_window, u_window, var), model = cartpole_model
     start = (y_window, u_window, 16 * var)
     goal = torch.zeros(1, 2, dtype=F64)
     out = predict(setup, 3 * GAINS, start[0], start[1], goal, start[2])
-    _, u = _monte_carlo(setup, 3 * GAINS, start, goal, 200_000, seed=1)
+    _, u = _monte_carlo(setup, model, 3 * GAINS, start, goal, 200_000, seed=1)
     assert float((u.abs() >= 3.0 - 1e-9).double().mean()) > 0.5
     se_mean, se_var = _standard_errors(u[:, 0])
     assert torch.all((u[:, 0].mean(0) - out.u_mean[0]).abs() < 4 * se_mean)
@@ -229,10 +237,10 @@ def test_the_closed_loop_follows_monte_carlo_over_ten_steps(  # type: ignore[no-
     the clip bites on a third of the commands, the loop is far from Gaussian, and the spread
     is underestimated (measured: means within 0.12 sd, Monte Carlo sd up to 1.44 times the
     predicted)."""
-    setup, start = cartpole_model
+    setup, start, model = cartpole_model
     goal = torch.zeros(10, 2, dtype=F64)
     out = predict(setup, scale * GAINS, start[0], start[1], goal, start[2])
-    y, _ = _monte_carlo(setup, scale * GAINS, start, goal, 50_000, seed=2)
+    y, _ = _monte_carlo(setup, model, scale * GAINS, start, goal, 50_000, seed=2)
     sd = out.y_var.sqrt()
     error = (y.mean(0) - out.y_mean).abs()
     assert torch.all(error < mean_tolerance * sd + 4 * y.std(0) / 50_000**0.5)

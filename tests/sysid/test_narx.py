@@ -108,7 +108,7 @@ def test_closed_loop_propagation_of_a_linear_system_is_exact() -> None:
     def step(
         mean: torch.Tensor, cov: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        return mean @ weights, weights.T @ cov @ weights, cov @ weights
+        return mean @ weights, weights.T @ cov @ weights, weights[None]
 
     policy = LinearPolicy(
         torch.tensor([[k]], dtype=torch.float64), torch.zeros(1, dtype=torch.float64)

@@ -160,7 +160,7 @@ def test_free_simulation_through_it_equals_the_textbook_one_with_gradients(outpu
 
         def step(mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
             out = fn(post, mean, cov)  # type: ignore[operator]
-            return out[0], out[1], out[2]
+            return out[0], out[1], out[-1]  # the gain
 
         pred = free_simulation(step, u, y_init, 2, 2, feedback_noise=noise, output_noise=noise)
         total = pred.mean.sin().sum() + pred.var.log().sum()
@@ -168,7 +168,7 @@ def test_free_simulation_through_it_equals_the_textbook_one_with_gradients(outpu
 
     def fast(post: GPPosterior, m: Tensor, c: Tensor) -> tuple[Tensor, ...]:
         mm = MomentMatcher(post)(m, c)
-        return mm.mean, mm.cov, mm.input_cov
+        return mm.mean, mm.cov, mm.input_gain
 
     for got, want in zip(
         trajectory_gradients(fast), trajectory_gradients(textbook_moment_match), strict=True
