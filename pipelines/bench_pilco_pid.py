@@ -25,7 +25,7 @@ from pipelines.liveness import mark_stale_runs, tracked_run
 from pipelines.partial import resumable_run
 from pipelines.policy_registry import register_iteration
 from pipelines.runners import Runner, one_torch_thread, task_runner
-from pipelines.tracking import git_commit, use_tracking_store
+from pipelines.tracking import git_commit, log_dataset_input, use_tracking_store
 from policies.bo_pid import tune_by_bayesian_optimization
 from policies.persistence import SavedDynamics, SavedPolicy
 from policies.pilco_pid import PilcoPidConfig, PilcoPidResult, default_config, run_pilco_pid
@@ -142,10 +142,10 @@ def _tune(plant: str, method: str, seed: int, store: str, max_iterations: int) -
         (config.history_y, config.history_u),
         f"{method} rollouts on {plant}, seed {seed}",
     )
-    write_dataset(dataset, store)
+    written = write_dataset(dataset, store)
     return {
         "row": asdict(row), "curve": curve, "bands": bands, "config": _config_params(config),
-        "hand_over": hand_over,
+        "hand_over": hand_over, "dataset": {"name": dataset.name, "sha256": written.sha256},
     }  # fmt: skip
 
 
@@ -162,8 +162,9 @@ def with_trials(row: PidRow, config: PilcoPidConfig) -> PidRow:
 
 def hand_over_models(
     plant: str, seed: int, config: PilcoPidConfig, result: PilcoPidResult
-) -> list[tuple[SavedDynamics, SavedPolicy, float]]:
-    """Each iteration's dynamics model and controller, ready to register."""
+) -> list[tuple[SavedDynamics, SavedPolicy, float, int]]:
+    """Each iteration's dynamics model and controller, ready to register, and the number of
+    rollouts the model was trained on."""
     held_dt = make_plant(plant, seed).dt * config.hold
     layout = {
         "plant": plant, "history_y": config.history_y, "history_u": config.history_u,
@@ -171,11 +172,12 @@ def hand_over_models(
     }  # fmt: skip
     limit = make_plant(plant, seed).command_limit
     out = []
-    for it in result.iterations:
+    before = len(result.rollouts) - len(result.iterations)  # the random ones
+    for k, it in enumerate(result.iterations):
         policy = SavedPolicy(
             config.structure, np.array(it.theta), held_dt, config.error_index, limit
         )
-        out.append((SavedDynamics(it.model, layout), policy, it.experienced_cost))
+        out.append((SavedDynamics(it.model, layout), policy, it.experienced_cost, before + k))
     return out
 
 
@@ -284,7 +286,9 @@ def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def _record_job(plant: str, experiment: str, parent_run_id: str, job: dict[str, Any]) -> str:
+def _record_job(
+    plant: str, experiment: str, parent_run_id: str, job: dict[str, Any], store: str
+) -> str:
     """One (method, seed) as a nested run, with each iteration's models registered; its id."""
     import mlflow
 
@@ -305,9 +309,13 @@ def _record_job(plant: str, experiment: str, parent_run_id: str, job: dict[str, 
         if row["rollouts_to_success"] is not None:
             final["rollouts_to_success"] = float(row["rollouts_to_success"])
         mlflow.log_metrics(final)
-        for k, (dynamics, policy, cost) in enumerate(job["hand_over"], start=1):
+        dataset = job["dataset"]
+        log_dataset_input(store, dataset["name"], dataset["sha256"], "rollouts")
+        for k, (dynamics, policy, cost, used) in enumerate(job["hand_over"], start=1):
+            lineage = {"dataset": dataset["name"], "dataset_sha256": dataset["sha256"],
+                       "rollouts": str(used)}  # fmt: skip
             registered = register_iteration(
-                make_plant(plant), dynamics, policy, cost, child.info.run_id, k
+                make_plant(plant), dynamics, policy, cost, child.info.run_id, k, lineage
             )
             mlflow.set_tags({f"registered.{n}.{k}": v for n, (v, _) in registered.items()})
         return str(child.info.run_id)
@@ -348,7 +356,7 @@ def bench_pilco_pid(
                 records.append(bench.done[key])
                 continue
             job = futures[key].result()
-            run_id = _record_job(plant, experiment, bench.parent.info.run_id, job)
+            run_id = _record_job(plant, experiment, bench.parent.info.run_id, job, store)
             record = {k: v for k, v in job.items() if k != "hand_over"} | {"run_id": run_id}
             bench.append(record)
             records.append(record)

@@ -115,8 +115,14 @@ def register_iteration(
     experienced_cost: float,
     run_id: str,
     iteration: int,
+    lineage: dict[str, str],
 ) -> dict[str, tuple[str, bool]]:
     """Log and register one iteration's dynamics model and controller (in the active run).
+
+    ``lineage`` (the rollouts ``dataset``, its ``dataset_sha256``, the number of
+    ``rollouts`` the model was trained on, a ``source_model`` it started from) is recorded
+    on both versions; the controller's also names the dynamics model version it was tuned
+    on (``dynamics_model``, a ``models:/`` URI).
 
     Returns:
         Registered name -> (version, became champion).
@@ -145,6 +151,13 @@ def register_iteration(
         pol_uri = log_deft_model(
             "policy", pol_folder, pol_sig, name=f"policy-iteration-{iteration}"
         )
-        for name, uri in ((f"{plant.name}-gp-narx", dyn_uri), (f"{plant.name}-pid", pol_uri)):
-            registered[name] = register(uri, name, experienced_cost, run_id, score=COST_TAG)
+        dyn_name, pol_name = f"{plant.name}-gp-narx", f"{plant.name}-pid"
+        registered[dyn_name] = register(
+            dyn_uri, dyn_name, experienced_cost, run_id, score=COST_TAG, lineage=lineage
+        )
+        tuned_on = {"dynamics_model": f"models:/{dyn_name}/{registered[dyn_name][0]}"}
+        registered[pol_name] = register(
+            pol_uri, pol_name, experienced_cost, run_id, score=COST_TAG,
+            lineage=lineage | tuned_on,
+        )  # fmt: skip
     return registered

@@ -160,13 +160,16 @@ def download_deft_artifact(model_uri: str, kind: str, what: str) -> Path:
 
 
 def register(
-    model_uri: str, name: str, rmse: float | None, run_id: str, score: str = RMSE_TAG
-) -> tuple[str, bool]:
+    model_uri: str, name: str, rmse: float | None, run_id: str, score: str = RMSE_TAG,
+    lineage: dict[str, str] | None = None,
+) -> tuple[str, bool]:  # fmt: skip
     """Register a logged model; move ``champion`` to it when its ``score`` (lower is better;
     the test RMSE for dynamics models) beats the champion's.
 
     Call only after the model's artifacts are logged: a version is then never left pointing
     at missing files, even when the process dies right here.
+
+    ``lineage`` (tags: what the model came from) is recorded on the version.
 
     Returns:
         The new version and whether it became the champion.
@@ -176,6 +179,7 @@ def register(
 
     client = mlflow.MlflowClient()
     tags = {"run_id": run_id} | ({score: repr(rmse)} if rmse is not None else {})
+    tags |= lineage or {}
     version = mlflow.register_model(model_uri, name, tags=tags)
     if rmse is None:  # a diverged model is registered for inspection, never champion
         return str(version.version), False

@@ -14,6 +14,7 @@ import os
 import subprocess
 import urllib.error
 import urllib.request
+import warnings
 from pathlib import Path
 from urllib.parse import unquote, urlparse
 
@@ -196,3 +197,22 @@ def git_commit() -> str:
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return f"{commit}-dirty" if dirty else commit
+
+
+def log_dataset_input(store: str | Path, name: str, sha256: str, context: str) -> None:
+    """Record a stored dataset as an input of the active run (MLflow's Dataset column and
+    lineage): its frame's schema, name, the store folder as its source, and its content
+    digest (MLflow keeps 36 characters of it; the tag ``dataset_sha256`` all 64)."""
+    import mlflow
+    import pandas as pd
+    from mlflow.data.pandas_dataset import from_pandas
+
+    from sysid.data.store import dataset_dir
+
+    folder = dataset_dir(Path(store), name)
+    frame = pd.read_parquet(folder)
+    with warnings.catch_warnings():  # MLflow registers its local source class twice
+        warnings.filterwarnings("ignore", "The specified dataset source can be interpreted")
+        dataset = from_pandas(frame, source=str(folder), name=name, digest=sha256[:36])
+    mlflow.log_input(dataset, context=context)
+    mlflow.set_tags({"dataset": name, "dataset_sha256": sha256})

@@ -16,7 +16,7 @@ from prefect import flow
 from pipelines.liveness import tracked_run
 from pipelines.policy_registry import register_iteration
 from pipelines.registry import download_deft_artifact
-from pipelines.tracking import git_commit, use_tracking_store
+from pipelines.tracking import git_commit, log_dataset_input, use_tracking_store
 from policies.persistence import SavedDynamics, SavedPolicy, load_dynamics
 from policies.pilco_pid import default_config, run_pilco_pid
 from policies.plants import make_plant
@@ -69,11 +69,12 @@ def tune_pid(
         name = f"{plant}-tune-pid-{run.info.run_id[:8]}"
         new = result.rollouts[len(earlier) :]
         layout = saved.layout | {"rollouts_dataset": name}
-        write_dataset(
+        written = write_dataset(
             rollouts_dataset(name, target, result.rollouts, (config.history_y, config.history_u),
                              f"tune-pid rollouts on {plant} from {model_uri}"),
             store,
         )  # fmt: skip
+        log_dataset_input(store, name, written.sha256, "rollouts")
         for k, it in enumerate(result.iterations, start=1):
             mlflow.log_metrics(
                 {"predicted_cost": it.predicted_cost, "experienced_cost": it.experienced_cost},
@@ -83,9 +84,14 @@ def tune_pid(
                 config.structure, np.array(it.theta), target.dt * config.hold,
                 config.error_index, target.command_limit,
             )  # fmt: skip
+            # iteration k's model: the given one, then refits on the rollouts so far
+            lineage = {
+                "dataset": name, "dataset_sha256": written.sha256,
+                "rollouts": str(len(earlier) + k - 1), "source_model": model_uri,
+            }  # fmt: skip
             register_iteration(
                 target, SavedDynamics(it.model, layout), policy, it.experienced_cost,
-                run.info.run_id, k,
+                run.info.run_id, k, lineage,
             )  # fmt: skip
         seconds = float(sum(r.seconds for r in new))
         gains = dict(zip(config.structure.names, result.iterations[-1].theta, strict=True))

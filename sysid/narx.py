@@ -15,6 +15,11 @@ std reaches the prior's within 40 steps and its mean goes flat (free-simulation 
 with 10 it is 0.474 (seeds 1-5). Furnace, the one near-linear dataset, loses 0.02 (1.211 to
 1.231), as do the smooth synthetic systems 3 and 4 (0.087 to 0.230, 1.652 to 1.874); no curb
 setting tried reached furnace's bound.
+
+For a controlled plant the same model is PILCO-PID's (thesis Sec. 4.3.1, "GP setup"): the
+target is the change ``y_t - y_{t-1}``, a least-squares linear part carries the near-linear
+bulk, the GP its residual, trained standardized on recordings in physical units
+(``target="change", linear=True, standardize=True``).
 """
 
 from __future__ import annotations

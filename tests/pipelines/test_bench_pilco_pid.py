@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from pipelines.bench_pilco_pid import bench_pilco_pid
 from pipelines.cli import app
-from sysid.data import list_datasets, read_dataset
+from sysid.data import list_datasets, read_dataset, stored_sha256
 
 
 def test_benchmark_rows_figures_store_and_runs(tmp_path: Path, own_tracking_store: str) -> None:
@@ -62,7 +62,19 @@ def test_registered_models_hand_over_to_tune_pid_in_a_fresh_process(
     policy = mlflow.pyfunc.load_model("models:/double-integrator-pid@champion")
     commands = policy.predict(pd.DataFrame({"y.position": np.linspace(1.0, 0.5, 10)}))
     assert list(commands.columns) == ["u.acceleration"] and np.isfinite(commands.to_numpy()).all()
-    assert np.abs(commands.to_numpy()).max() <= 2.0  # squashed to the command limit
+    assert np.abs(commands.to_numpy()).max() <= 2.0  # clipped to the command limit
+    # lineage: the controller names the model version it was tuned on and the rollouts
+    name = "double-integrator-pilco-pid-seed2"
+    pid = client.get_model_version_by_alias("double-integrator-pid", "champion")
+    dynamics = client.get_model_version_by_alias("double-integrator-gp-narx", "champion")
+    assert pid.tags["dynamics_model"] == f"models:/double-integrator-gp-narx/{dynamics.version}"
+    for version in (pid, dynamics):
+        assert version.tags["dataset"] == name and version.tags["rollouts"] == "4"
+        assert version.tags["dataset_sha256"] == stored_sha256(store, name)
+    inputs = mlflow.get_run(pid.run_id).inputs.dataset_inputs
+    assert [(i.dataset.name, i.dataset.digest) for i in inputs] == [
+        (name, stored_sha256(store, name)[:36])
+    ]
     command = [
         sys.executable, "-m", "pipelines.cli", "tune-pid", "--plant", "double-integrator",
         "--model-uri", "models:/double-integrator-gp-narx@champion", "--iterations", "1",
@@ -80,6 +92,10 @@ def test_registered_models_hand_over_to_tune_pid_in_a_fresh_process(
     assert f"\n{outcome} after 1 iteration(s), {seconds:.1f} s on the plant" in "\n" + tuned.stdout
     recorded = read_dataset(store, "double-integrator-pilco-pid-seed2").experiments
     assert len(runs) == 1 and runs["params.earlier_rollouts"][0] == str(len(recorded))
+    tuned_pid = client.get_model_version("double-integrator-pid", str(int(pid.version) + 1))
+    assert tuned_pid.tags["source_model"] == "models:/double-integrator-gp-narx@champion"
+    assert tuned_pid.tags["rollouts"] == str(len(recorded))
+    assert tuned_pid.tags["dataset_sha256"] == stored_sha256(store, tuned_pid.tags["dataset"])
     missing = CliRunner().invoke(app, [*command[3:7], "models:/no-such-model@champion",
                                        "--store", str(store)])  # fmt: skip
     assert missing.exit_code == 1 and "no-such-model" in missing.output
