@@ -8,6 +8,7 @@ the loop's data, so no random rollouts are run. New rollouts are stored as the d
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import numpy as np
@@ -20,7 +21,7 @@ from pipelines.tracking import git_commit, log_dataset_input, use_tracking_store
 from policies.persistence import SavedDynamics, SavedPolicy, load_dynamics
 from policies.pilco_pid import default_config, run_pilco_pid
 from policies.plants import make_plant
-from policies.plants.base import Rollout
+from policies.plants.base import Plant, Rollout
 from policies.recording import rollouts_dataset
 from sysid.data import read_dataset, write_dataset
 
@@ -34,6 +35,32 @@ def load_registered_dynamics(model_uri: str) -> SavedDynamics:
     return load_dynamics(
         download_deft_artifact(model_uri, "pilco_dynamics", "a PILCO-PID dynamics model")
     )
+
+
+def check_fits(model_uri: str, layout: dict[str, Any], plant: Plant, hold: int) -> None:
+    """Refuse a model trained for another plant, other channels or another period.
+
+    Raises:
+        ValueError: naming what the model was trained on and what the plant has.
+    """
+    if layout.get("plant") != plant.name:
+        raise ValueError(
+            f"model '{model_uri}' was trained on plant '{layout.get('plant')}', not "
+            f"'{plant.name}'"
+        )
+    for kind, signals in (("inputs", plant.inputs), ("outputs", plant.outputs)):
+        names = [s.name for s in signals]
+        if layout.get(kind) != names:
+            raise ValueError(
+                f"model '{model_uri}' was trained with {kind} {layout.get(kind)}; plant "
+                f"'{plant.name}' has {names}"
+            )
+    period = plant.dt * hold
+    if not math.isclose(float(layout.get("dt", math.nan)), period, rel_tol=1e-9):
+        raise ValueError(
+            f"model '{model_uri}' was trained at a period of {layout.get('dt')} s; plant "
+            f"'{plant.name}' is controlled every {period:g} s ({hold} x {plant.dt:g} s)"
+        )
 
 
 def stored_rollouts(store: str, name: str) -> list[Rollout]:
@@ -51,17 +78,14 @@ def tune_pid(
 
     experiment = use_tracking_store()  # before the download: the URI resolves in this store
     saved = load_registered_dynamics(model_uri)
-    if saved.layout.get("plant") != plant:
-        raise ValueError(
-            f"model '{model_uri}' was trained on plant '{saved.layout.get('plant')}', not '{plant}'"
-        )
     layout = saved.layout
     config = dataclasses.replace(
         default_config(plant, seed), history_y=layout["history_y"], history_u=layout["history_u"],
         hold=layout["hold"], max_iterations=max_iterations,
     )  # fmt: skip
-    earlier = stored_rollouts(store, saved.layout["rollouts_dataset"])
     target = make_plant(plant, seed)
+    check_fits(model_uri, layout, target, default_config(plant, seed).hold)
+    earlier = stored_rollouts(store, saved.layout["rollouts_dataset"])
     with tracked_run(experiment_id=experiment, run_name=f"tune-pid-{plant}") as run:
         mlflow.log_params({"plant": plant, "model_uri": model_uri, "git_commit": git_commit(),
                            "earlier_rollouts": len(earlier)})  # fmt: skip

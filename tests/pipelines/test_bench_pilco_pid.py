@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 from typer.testing import CliRunner
@@ -104,3 +105,26 @@ def test_registered_models_hand_over_to_tune_pid_in_a_fresh_process(
          "--model-uri", "models:/x@champion"], capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert plant.returncode == 2 and "unknown plant 'moon-lander'" in plant.stdout + plant.stderr
+
+
+def test_a_model_for_other_channels_or_another_period_is_refused() -> None:
+    import pytest
+
+    from pipelines.tune_pid import check_fits
+    from policies.plants import make_plant
+
+    plant = make_plant("cartpole-lag")
+    fits = {"plant": "cartpole-lag", "inputs": ["cart_acceleration_command"],
+            "outputs": ["cart_position", "pole_angle"], "dt": 0.04}  # fmt: skip
+    check_fits("models:/m@champion", fits, plant, 4)
+    wrong = [
+        ({"plant": "double-integrator"},
+         "trained on plant 'double-integrator', not 'cartpole-lag'"),
+        ({"outputs": ["cart_position"]},
+         "trained with outputs ['cart_position']; plant 'cartpole-lag' has ['cart_position', "
+         "'pole_angle']"),
+        ({"dt": 0.01}, "period of 0.01 s; plant 'cartpole-lag' is controlled every 0.04 s (4 x"),
+    ]  # fmt: skip
+    for change, message in wrong:
+        with pytest.raises(ValueError, match=re.escape(message)):
+            check_fits("models:/m@champion", fits | change, plant, 4)
