@@ -45,8 +45,7 @@ def check_fits(model_uri: str, layout: dict[str, Any], plant: Plant, hold: int) 
     """
     if layout.get("plant") != plant.name:
         raise ValueError(
-            f"model '{model_uri}' was trained on plant '{layout.get('plant')}', not "
-            f"'{plant.name}'"
+            f"model '{model_uri}' was trained on plant '{layout.get('plant')}', not '{plant.name}'"
         )
     for kind, signals in (("inputs", plant.inputs), ("outputs", plant.outputs)):
         names = [s.name for s in signals]

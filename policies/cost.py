@@ -1,5 +1,4 @@
-"""Closed-form Gaussian expectations the policy search needs: PILCO's saturating cost and
-the moments of a command clipped to its limits.
+"""PILCO's saturating cost and its closed-form Gaussian expectation.
 
 References:
     Doerr (2021), eq. 55; Deisenroth and Rasmussen (2011), PILCO.
@@ -7,12 +6,8 @@ References:
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import Tensor
-
-_SQRT_2PI = math.sqrt(2 * math.pi)
 
 
 def saturating_cost(z: Tensor, target: Tensor, weight: Tensor) -> Tensor:
@@ -47,39 +42,3 @@ def expected_saturating_cost(mean: Tensor, cov: Tensor, target: Tensor, weight: 
     quad = (d.transpose(-1, -2) @ solved)[..., 0, 0]
     cost: Tensor = 1 - torch.exp(-quad / 2) / torch.sqrt(torch.linalg.det(a))
     return cost
-
-
-def clip_moments(mean: Tensor, cov: Tensor, limit: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Moments of ``clip(u, -limit, limit)`` for ``u ~ N(mean, cov)``: the plant's saturation.
-
-    With ``u_i = m_i + s_i z``, ``clip(u_i) - m_i = s_i clip(z, a_i, b_i)`` for
-    ``a_i = (-l_i - m_i) / s_i``, ``b_i = (l_i - m_i) / s_i``, whose moments are closed forms
-    in the standard normal's ``Phi`` and ``phi``: the means and variances are exact. By
-    Stein's lemma ``Cov(x, clip(u)) = Cov(x, u) C`` exactly for any ``x`` jointly Gaussian
-    with ``u``, ``C = diag(P(|u_i| < l_i))``. Between two clipped commands the covariance is
-    ``C_i Cov(u_i, u_j) C_j`` (exact when neither saturates, an approximation otherwise; the
-    matrix stays positive semi-definite since ``Var(clip u_i) >= C_i^2 Var(u_i)``).
-
-    Args:
-        mean: ``(Du,)``.
-        cov: ``(Du, Du)``.
-        limit: ``(Du,)``.
-
-    Returns:
-        Mean ``(Du,)``, covariance ``(Du, Du)`` of the clipped command, and ``C`` ``(Du, Du)``.
-    """
-    var = torch.diagonal(cov)
-    # a floor far below any command's resolution keeps a deterministic command finite
-    sd = torch.sqrt(var.clamp_min(0.0) + (1e-12 * limit) ** 2)
-    a, b = (-limit - mean) / sd, (limit - mean) / sd
-    below, above = torch.special.ndtr(a), torch.special.ndtr(-b)
-    pdf_a, pdf_b = torch.exp(-a * a / 2) / _SQRT_2PI, torch.exp(-b * b / 2) / _SQRT_2PI
-    inside = 1 - below - above
-    z_mean = a * below + b * above + pdf_a - pdf_b  # E[clip(z, a, b)]
-    z_square = a * a * below + b * b * above + inside + a * pdf_a - b * pdf_b
-    out_mean = mean + sd * z_mean
-    out_var = sd * sd * (z_square - z_mean * z_mean).clamp_min(0.0)
-    factor = torch.diag(inside)
-    out_cov = factor @ cov @ factor
-    out_cov = out_cov - torch.diag(out_cov.diagonal()) + torch.diag(out_var)
-    return out_mean, out_cov, factor

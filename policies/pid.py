@@ -1,14 +1,11 @@
-"""Multivariate PID control as a static state feedback on an augmented state (PILCO-PID).
+"""Multivariate PID control as a linear feedback with memory (PILCO-PID).
 
-The physical state ``x_t`` is augmented to ``z_t = (x_t, e_{t-1}, dT sum_{tau<t} e_tau)``
-(eq. 33); with the desired state ``x_des,t`` (eq. 34) every further quantity the PID law
-needs is a linear function (eqs. 35-40)::
-
-    z~_t = (z_t, x_des,t, e_t, dT sum_{tau<=t} e_tau, (e_t - e_{t-1}) / dT)
-
-and the controller is ``u_t = K(theta) (e_t, I_t, D_t)`` (eq. 41) with structural zeros in
-``K`` (eqs. 42-43). Because every step is linear, a Gaussian over ``(z_t, x_des,t)`` stays
-Gaussian and its moments follow exactly (:func:`augmentation_matrix`).
+The physical state is augmented by the PID's memory ``(e_{t-1}, dT sum_{tau<t} e_tau)``
+(eq. 33); with the desired state ``x_des,t`` (eq. 34) every quantity the PID law needs is a
+linear function of the measurement and that memory (eqs. 35-40), and the controller is
+``u_t = K(theta) (e_t, I_t, D_t)`` (eq. 41) with structural zeros in ``K`` (eqs. 42-43).
+Because every step is linear, a Gaussian over the loop's state stays Gaussian up to the
+plant's clip (:func:`pid_feedback`, propagated by :func:`sysid.closed_loop.closed_loop`).
 
 Shapes: ``Dx`` physical state, ``De`` error (a subset of the state chosen by
 ``error_index``), ``Du`` commands.
@@ -25,6 +22,8 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 from torch import Tensor
+
+from sysid.closed_loop import LinearFeedback
 
 
 @dataclass(frozen=True)
@@ -92,42 +91,48 @@ def cartpole_structure() -> PIDStructure:
     return PIDStructure(1, 2, entries)
 
 
-def augmentation_matrix(state_dim: int, error_index: list[int], dt: float) -> Tensor:
-    """The linear map from ``(z_t, x_des,t)`` to ``z~_t`` (eqs. 34-40).
+def pid_feedback(
+    structure: PIDStructure,
+    theta: Tensor,
+    error_index: tuple[int, ...],
+    output_dim: int,
+    dt: float,
+    goal: Tensor,
+    limit: Tensor | None,
+) -> LinearFeedback:
+    """The PID law of eq. 32 as a linear feedback with memory ``c = (e_{t-1}, I_{t-1})``
+    (eqs. 33-40): with ``e_t = g_t - P y_t``, ``I_t = I_{t-1} + dT e_t`` and
+    ``D_t = (e_t - e_{t-1}) / dT``, the command ``K_p e_t + K_i I_t + K_d D_t`` is
 
-    ``z_t = (x_t (Dx), e_{t-1} (De), I_{t-1} (De))``, ``x_des,t`` has ``De`` entries (the
-    desired values of the errored state components), and
-    ``z~_t = (z_t, x_des,t, e_t, I_t, D_t)``.
+        ``[-K_d / dT, K_i] c + (K_p + dT K_i + K_d / dT) (g_t - P y_t)``
 
-    Returns:
-        Shape ``(Dx + 6 De, Dx + 3 De)``.
+    and ``c_t = (g_t - P y_t, I_{t-1} + dT (g_t - P y_t))``; the plant's clip at ``limit``.
+
+    Args:
+        structure: the gain structure.
+        theta: gains ``(P,)``, differentiable.
+        error_index: the controlled outputs (``De``).
+        output_dim: ``Dy``.
+        dt: controller period, s.
+        goal: desired controlled outputs per step, ``(H, De)``.
+        limit: command limits ``(Du,)``, or ``None``.
     """
-    dx, de = state_dim, len(error_index)
-    n_in = dx + 3 * de
-    eye = torch.eye(de, dtype=torch.float64)
-    select = torch.zeros(de, dx, dtype=torch.float64)
-    select[torch.arange(de), torch.as_tensor(error_index)] = 1.0
-    # row blocks of the error: e_t = x_des - x[error_index] (35)
-    error = torch.zeros(de, n_in, dtype=torch.float64)
-    error[:, :dx] = -select
-    error[:, dx + 2 * de :] = eye
-    previous = torch.zeros(de, n_in, dtype=torch.float64)
-    previous[:, dx : dx + de] = eye
-    integral = torch.zeros(de, n_in, dtype=torch.float64)
-    integral[:, dx + de : dx + 2 * de] = eye
-    return torch.cat(
-        [
-            torch.eye(n_in, dtype=torch.float64),
-            error,  # e_t
-            integral + dt * error,  # I_t = I_{t-1} + dT e_t (37)
-            (error - previous) / dt,  # D_t (36)
-        ]
+    de, dtype = len(error_index), goal.dtype
+    k = structure.gain_matrix(theta)
+    kp, ki, kd = k[:, :de], k[:, de : 2 * de], k[:, 2 * de :]
+    pick = torch.zeros(de, output_dim, dtype=dtype)
+    pick[torch.arange(de), torch.as_tensor(error_index)] = 1.0
+    now = kp + dt * ki + kd / dt  # acts on e_t
+    zeros, eye = torch.zeros(de, de, dtype=dtype), torch.eye(de, dtype=dtype)
+    return LinearFeedback(
+        memory_gain=torch.cat([-kd / dt, ki], 1),
+        output_gain=-now @ pick,
+        offset=goal @ now.T,
+        memory_transition=torch.cat([torch.cat([zeros, zeros], 1), torch.cat([zeros, eye], 1)]),
+        memory_input=torch.cat([-pick, -dt * pick]),
+        memory_offset=torch.cat([goal, dt * goal], 1),
+        limit=limit,
     )
-
-
-def initial_pid_state(x0_error: Tensor) -> tuple[Tensor, Tensor]:
-    """``(e_{-1}, I_{-1})`` of eq. 45: the initial error (no derivative kick) and zero."""
-    return x0_error.clone(), torch.zeros_like(x0_error)
 
 
 @dataclass

@@ -45,12 +45,16 @@ from pyro.nn import PyroModule, PyroParam
 from torch import Tensor
 from torch.distributions import constraints
 
+from sysid.closed_loop import LinearFeedback, closed_loop
 from sysid.evaluate import pooled_rmse
 from sysid.gp import GPPosterior, SquaredExponential, jitter_cholesky
 from sysid.gp.sparse import Callback
 from sysid.narx import GPNARX, gp_step
-from sysid.simulate import Policy, Predictive, Recording, free_simulation
+from sysid.simulate import Predictive, Recording, free_simulation
 
+Policy = LinearFeedback
+"""A memoryless linear feedback on the measured outputs (:meth:`LinearFeedback.static`,
+optionally clipped)."""
 Policies = list[Policy | None] | None
 """Per recording, the feedback policy that produced its inputs (closed loop, eq. 66), or
 ``None`` for open-loop (given) inputs."""
@@ -233,16 +237,31 @@ class MSGP(PyroModule):
     def _simulate(
         self, posterior: GPPosterior, u: Tensor, y_init: Tensor, policy: Policy | None = None
     ) -> Predictive:
-        return free_simulation(
-            gp_step(posterior),
-            u,
-            y_init,
-            self.history_u,
-            self.history_y,
-            feedback_noise=self.process_noise,
-            output_noise=self.obs_noise,
-            init_var=self.obs_noise,
-            policy=policy,
+        if policy is None:
+            return free_simulation(
+                gp_step(posterior), u, y_init, self.history_u, self.history_y,
+                feedback_noise=self.process_noise, output_noise=self.obs_noise,
+                init_var=self.obs_noise,
+            )  # fmt: skip
+        if policy.memory_dim:
+            raise ValueError("MSGP's closed loop takes a feedback without memory")
+        # from t = L - 1, whose command is the recording's: the window of given outputs
+        # (latent, each with the observation noise's variance) and the commands before it
+        lag, (ly, lu), dy = self.lag, (self.history_y, self.history_u), y_init.shape[1]
+        window = torch.flip(y_init[lag - ly :], [0]).reshape(-1)
+        commands = torch.flip(u[lag - lu : lag - 1], [0]).reshape(-1)
+        start_cov = torch.block_diag(  # type: ignore[no-untyped-call]
+            torch.diag(self.obs_noise.repeat(ly)),
+            torch.zeros(commands.numel(), commands.numel(), dtype=u.dtype),
+        )
+        loop = closed_loop(
+            gp_step(posterior), policy, torch.cat([window, commands]), start_cov,
+            u.shape[0] - lag, history_y=ly, history_u=lu, feedback_noise=self.process_noise,
+            output_noise=self.obs_noise, given_commands=u[lag - 1 : lag],
+        )  # fmt: skip
+        return Predictive(
+            mean=torch.cat([y_init, loop.x_mean[1:]]),
+            var=torch.cat([self.obs_noise.expand(lag, dy), loop.x_var[1:] + self.obs_noise]),
         )
 
     def forward(self, recordings: list[Recording], policies: Policies = None) -> None:

@@ -61,26 +61,6 @@ def regressors(u: Tensor, y: Tensor, history_u: int, history_y: int) -> tuple[Te
     return torch.cat(parts, dim=1), y[lag:]
 
 
-Policy = Callable[[Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]
-"""A feedback policy on a Gaussian output belief: ``(mean (Dy,), cov (Dy, Dy))`` to the input's
-mean ``(Du,)``, covariance ``(Du, Du)`` and ``cov(y)^{-1} cov(y, u)`` of shape ``(Dy, Du)``."""
-
-
-class LinearPolicy:
-    """``u = W y + b``: exact Gaussian propagation (Doerr 2021, eq. 74).
-
-    Args:
-        gain: ``W``, shape ``(Du, Dy)``.
-        offset: ``b``, shape ``(Du,)``.
-    """
-
-    def __init__(self, gain: Tensor, offset: Tensor) -> None:
-        self.gain, self.offset = gain, offset
-
-    def __call__(self, mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        return self.gain @ mean + self.offset, self.gain @ cov @ self.gain.T, self.gain.T
-
-
 def free_simulation(
     step: Step,
     u: Tensor,
@@ -92,18 +72,15 @@ def free_simulation(
     output_noise: Tensor,
     init_var: Tensor | None = None,
     propagate_uncertainty: bool = True,
-    policy: Policy | None = None,
 ) -> Predictive:
-    """Simulate a model freely from ``L`` given outputs, feeding back its own predictions.
+    """Simulate a model freely from ``L`` given outputs over given inputs, feeding back its
+    own predictions (closed loop: :func:`sysid.closed_loop.closed_loop`).
 
-    The window belief is one Gaussian over outputs and inputs. Open loop, inputs are the
-    given ``u`` (no uncertainty). Closed loop, ``u_t`` comes from ``policy`` applied to the
-    belief of the observed output ``y_t`` (prediction plus ``output_noise``), so its
-    uncertainty and its correlation with the outputs enter the next regressors (eq. 74).
+    The window belief is one Gaussian over outputs and inputs; the inputs are known.
 
     Args:
         step: the model's one-step moments (module ``Step``).
-        u: inputs, shape ``(T, Du)``; closed loop only the first ``L`` rows are used.
+        u: inputs, shape ``(T, Du)``.
         y_init: the first ``L = max(L_u, L_y)`` outputs, shape ``(L, Dy)``.
         history_u: ``L_u``.
         history_y: ``L_y``.
@@ -113,7 +90,6 @@ def free_simulation(
             shape ``(Dy,)``.
         init_var: variance of the given outputs, shape ``(Dy,)`` (default 0).
         propagate_uncertainty: ``False`` propagates the mean only (zero window covariance).
-        policy: closed-loop feedback (module ``Policy``), or ``None`` for open loop.
 
     Returns:
         Predictive mean and variance of the outputs, shape ``(T, Dy)``; the first ``L`` rows
@@ -157,14 +133,8 @@ def free_simulation(
         means.append(f_mean)
         variances.append((x_cov.diagonal() + output_noise)[None])
         joint = torch.cat([torch.cat([cov, x_cross], 1), torch.cat([x_cross.T, x_cov], 1)])
-        if policy is None or dw == 0:
-            u_mean = u[t, :dw]
-            joint = torch.nn.functional.pad(joint, (0, dw, 0, dw))  # known inputs
-        else:
-            u_mean, u_cov, io = policy(x_mean, x_cov + torch.diag(output_noise))
-            # u depends on the window only through y_t = x_t + noise
-            u_cross = torch.cat([x_cross, x_cov]) @ io  # Cov([w, x_t], u_t)
-            joint = torch.cat([torch.cat([joint, u_cross], 1), torch.cat([u_cross.T, u_cov], 1)])
+        u_mean = u[t, :dw]
+        joint = torch.nn.functional.pad(joint, (0, dw, 0, dw))  # known inputs
         cov = joint.reshape(-1)[pick_cov].view(ny + nu, ny + nu)
         mean = torch.cat([mean, x_mean, u_mean])[pick]
     return Predictive(mean=torch.cat(means), var=torch.cat(variances))

@@ -1,4 +1,4 @@
-"""The augmented-state PID equals the direct discrete PID; Gaussians pass through exactly."""
+"""The PID as a linear feedback with memory equals the direct discrete PID."""
 
 from __future__ import annotations
 
@@ -6,13 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from policies.pid import (
-    PIDController,
-    PIDStructure,
-    augmentation_matrix,
-    cartpole_structure,
-    initial_pid_state,
-)
+from policies.pid import PIDController, PIDStructure, cartpole_structure, pid_feedback
 
 DT = 0.04
 
@@ -33,51 +27,27 @@ def direct_pid(theta: np.ndarray, errors: np.ndarray) -> np.ndarray:
     return np.array(u)
 
 
-def test_augmented_state_reproduces_the_direct_pid_step_by_step() -> None:
+def test_the_linear_feedback_reproduces_the_direct_pid_step_by_step() -> None:
     rng = np.random.default_rng(0)
     structure = cartpole_structure()
     theta = rng.standard_normal(5)
-    x = rng.standard_normal((50, 3))  # a 3-dim state; errors on components 2 and 0
+    y = rng.standard_normal((50, 3))  # 3 outputs; errors on outputs 2 and 0
     goal = rng.standard_normal((50, 2))
-    errors = goal - x[:, [2, 0]]
-    expected = direct_pid(theta, errors)
+    expected = direct_pid(theta, goal - y[:, [2, 0]])
 
-    m = augmentation_matrix(3, [2, 0], DT)
-    k = structure.gain_matrix(torch.as_tensor(theta))
-    previous, integral = initial_pid_state(torch.as_tensor(errors[0]))
+    fb = pid_feedback(structure, torch.as_tensor(theta), (2, 0), 3, DT, torch.as_tensor(goal),
+                      None)  # fmt: skip
+    memory = torch.cat([torch.as_tensor(goal[0] - y[0, [2, 0]]), torch.zeros(2)])  # eq. 45
     for t in range(50):
-        z = torch.cat([torch.as_tensor(x[t]), previous, integral, torch.as_tensor(goal[t])])
-        augmented = m @ z
-        pid_inputs = augmented[-6:]  # e_t, I_t, D_t
-        u = k @ pid_inputs
-        assert float(u[0]) == pytest.approx(expected[t], rel=1e-12, abs=1e-12)
-        previous, integral = augmented[-6:-4], augmented[-4:-2]  # z_{t+1} parts (eq. 44)
+        y_t = torch.as_tensor(y[t])
+        f_t, a_t = fb.offsets(t)
+        u = fb.memory_gain @ memory + fb.output_gain @ y_t + f_t
+        assert float(u[0]) == pytest.approx(expected[t], rel=1e-11, abs=1e-11)
+        memory = fb.memory_transition @ memory + fb.memory_input @ y_t + a_t
 
     controller = PIDController(structure, theta, DT, (2, 0), goal=lambda t: goal[round(t / DT)])
-    applied = [controller(t * DT, x[t])[0] for t in range(50)]
+    applied = [controller(t * DT, y[t])[0] for t in range(50)]
     np.testing.assert_allclose(applied, expected, rtol=1e-12, atol=1e-12)
-
-
-def test_gaussian_through_augmentation_and_pid_law_matches_monte_carlo() -> None:
-    rng = np.random.default_rng(1)
-    structure = cartpole_structure()
-    k = structure.gain_matrix(torch.as_tensor(rng.standard_normal(5)))
-    m = augmentation_matrix(2, [0, 1], DT)
-    dim = m.shape[1]
-    root = rng.standard_normal((dim, dim)) * 0.3
-    cov = torch.as_tensor(root @ root.T + 0.01 * np.eye(dim))
-    mean = torch.as_tensor(rng.standard_normal(dim))
-    policy = torch.cat([torch.zeros(1, dim), k], dim=1)  # u from the last 6 entries of z~
-    out = torch.cat([m, (policy[:, : m.shape[0]] @ m)])  # (z~, u) as one linear map
-    closed_mean, closed_cov = out @ mean, out @ cov @ out.T
-    samples = rng.multivariate_normal(mean.numpy(), cov.numpy(), size=200_000)
-    mapped = samples @ out.numpy().T
-    se = np.sqrt(np.diag(closed_cov.numpy()) / len(samples))
-    assert np.all(np.abs(mapped.mean(0) - closed_mean.numpy()) < 5 * se)
-    c = closed_cov.numpy()
-    # standard error of a sample covariance: sqrt((s_ii s_jj + s_ij^2) / N)
-    cov_se = np.sqrt((np.outer(np.diag(c), np.diag(c)) + c**2) / len(samples))
-    assert np.all(np.abs(np.cov(mapped.T) - c) < 5 * cov_se)
 
 
 def test_structures_refuse_wrong_shapes() -> None:

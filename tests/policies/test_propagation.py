@@ -57,7 +57,7 @@ def test_without_uncertainty_the_moments_follow_the_deterministic_loop() -> None
     goal = torch.tensor([[0.2, 0.0]], dtype=F64).repeat(30, 1)
     out = predict(setup, theta, y_window, u_window, goal, window_var=torch.zeros(2, dtype=F64))
 
-    # the same loop by hand: PID (eq. 32), sine squashing, y_{t+1} = y_t + GP mean
+    # the same loop by hand: PID (eq. 32), the clip, y_{t+1} = y_t + GP mean
     k = setup.structure.gain_matrix(theta)
     ys, us = [y_window[1], y_window[0]], [u_window[0]]
     previous, integral = goal[0] - ys[-1], torch.zeros(2, dtype=F64)

@@ -73,9 +73,9 @@ def test_training_lowers_the_trajectory_loss_and_improves_free_simulation() -> N
 
 
 def test_closed_loop_trajectories_enter_the_likelihood_through_the_policy() -> None:
-    from sysid.simulate import LinearPolicy
+    from sysid.closed_loop import LinearFeedback
 
-    policy = LinearPolicy(
+    policy = LinearFeedback.static(
         torch.tensor([[-0.5]], dtype=torch.float64), torch.zeros(1, dtype=torch.float64)
     )
     g = torch.Generator().manual_seed(6)
@@ -97,7 +97,7 @@ def test_closed_loop_trajectories_enter_the_likelihood_through_the_policy() -> N
     scrambled = u.clone()
     scrambled[model.lag :] = torch.randn(60 - model.lag, 1, generator=g, dtype=torch.float64)
 
-    def log_prob(inputs: torch.Tensor, policies: list[LinearPolicy] | None) -> float:
+    def log_prob(inputs: torch.Tensor, policies: list[LinearFeedback] | None) -> float:
         trace = poutine.trace(model).get_trace([(inputs, y)], policies)
         trace.compute_log_prob()
         return float(trace.nodes["y_0"]["log_prob_sum"])
@@ -108,6 +108,16 @@ def test_closed_loop_trajectories_enter_the_likelihood_through_the_policy() -> N
     site = poutine.trace(model).get_trace([(u, y)], [policy]).nodes["y_0"]["fn"]
     pred = model.simulate(u, y[: model.lag], policy=policy)
     torch.testing.assert_close(site.base_dist.loc, pred.mean[model.lag :], rtol=1e-12, atol=0)
+    # a feedback that commands zero is the open loop over zero inputs after the first L
+    silent = LinearFeedback.static(torch.zeros(1, 1, dtype=torch.float64), torch.zeros(1))
+    zero = u.clone()
+    zero[model.lag :] = 0.0
+    closed, opened = (
+        model.simulate(u, y[: model.lag], policy=silent),
+        model.simulate(zero, y[: model.lag]),
+    )
+    torch.testing.assert_close(closed.mean, opened.mean, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(closed.var, opened.var, rtol=1e-12, atol=1e-14)
 
 
 def test_validation_picks_the_step_count_with_the_best_held_out_tails() -> None:

@@ -96,39 +96,3 @@ def test_gp_narx_same_seed_same_model() -> None:
         pyro.set_rng_seed(3)
         losses.append(GPNARX(1, 1, num_inducing=20, num_steps=30, seed=3).fit(data))
     assert losses[0] == losses[1]
-
-
-def test_closed_loop_propagation_of_a_linear_system_is_exact() -> None:
-    """y_t = a y_{t-1} + b u_{t-1} + e_t with u_t = k y_t: var_t = s2 sum_i (a + b k)^(2i)."""
-    from sysid.simulate import LinearPolicy, free_simulation
-
-    a, b, k, s2 = 0.9, 0.5, -0.6, 0.01
-    weights = torch.tensor([[a], [b]], dtype=torch.float64)
-
-    def step(
-        mean: torch.Tensor, cov: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        return mean @ weights, weights.T @ cov @ weights, weights[None]
-
-    policy = LinearPolicy(
-        torch.tensor([[k]], dtype=torch.float64), torch.zeros(1, dtype=torch.float64)
-    )
-    noise = torch.tensor([s2], dtype=torch.float64)
-    pred = free_simulation(
-        step,
-        torch.zeros(8, 1, dtype=torch.float64),
-        torch.ones(1, 1, dtype=torch.float64),
-        1,
-        1,
-        feedback_noise=noise,
-        output_noise=torch.zeros(1, dtype=torch.float64),
-        policy=policy,
-    )
-    pole = a + b * k
-    # the first input is given (0), so y_1 = a y_0; from then on the loop is closed
-    expected_mean = [1.0, a] + [a * pole**i for i in range(1, 7)]
-    expected_var = [0.0, s2] + [
-        s2 * sum(pole ** (2 * i) for i in range(j + 1)) for j in range(1, 7)
-    ]
-    np.testing.assert_allclose(pred.mean[:, 0].numpy(), expected_mean, rtol=1e-12)
-    np.testing.assert_allclose(pred.var[:, 0].numpy(), expected_var, rtol=1e-12)
