@@ -45,6 +45,8 @@ class PidRow:
     iterations: int | None
     """Policy iterations after the random rollouts up to success (``None``: none)."""
     rollouts_to_success: int | None
+    rollouts: int
+    """Rollouts the method ran (its budget when it did not succeed)."""
     interaction_seconds: float
     """Plant time of all rollouts the method ran."""
     final_cost: float
@@ -69,6 +71,7 @@ def _pilco_row(result: PilcoPidResult, config: PilcoPidConfig, seed: int, second
         result.success,
         n if result.success else None,
         config.random_rollouts + n if result.success else None,
+        len(result.rollouts),
         result.interaction_seconds,
         last.experienced_cost,
         dict(zip(config.structure.names, last.theta, strict=True)),
@@ -119,6 +122,7 @@ def _tune(plant: str, method: str, seed: int, store: str, max_iterations: int) -
             n is not None,
             None,
             n,
+            len(bo.evaluations),
             bo.interaction_seconds,
             last.cost,
             dict(zip(config.structure.names, last.theta, strict=True)),
@@ -271,17 +275,20 @@ def band_figure(job: dict[str, Any], outputs: list[str]) -> go.Figure:
 
 
 def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per method: successes, and mean/std of rollouts to success and interaction seconds
-    over the successful seeds."""
+    """Per method, over every seed: successes and the success rate, and mean/std of the
+    rollouts and interaction seconds each seed used, a seed that never succeeded counted
+    with all it ran (its budget)."""
     out = []
     for method in dict.fromkeys(r["method"] for r in rows):
         group = [r for r in rows if r["method"] == method]
-        ok = [r for r in group if r["success"]]
-        entry: dict[str, Any] = {"method": method, "seeds": len(group), "successes": len(ok)}
-        for key in ("rollouts_to_success", "interaction_seconds"):
-            values = np.array([r[key] for r in ok], dtype=float)
-            entry[f"{key}_mean"] = float(values.mean()) if len(ok) else None
-            entry[f"{key}_std"] = float(values.std()) if len(ok) else None
+        successes = sum(bool(r["success"]) for r in group)
+        entry: dict[str, Any] = {
+            "method": method, "seeds": len(group), "successes": successes,
+            "success_rate": successes / len(group),
+        }  # fmt: skip
+        for key in ("rollouts", "interaction_seconds"):
+            values = np.array([r[key] for r in group], dtype=float)
+            entry[f"{key}_mean"], entry[f"{key}_std"] = float(values.mean()), float(values.std())
         out.append(entry)
     return out
 

@@ -128,3 +128,20 @@ def test_a_model_for_other_channels_or_another_period_is_refused() -> None:
     for change, message in wrong:
         with pytest.raises(ValueError, match=re.escape(message)):
             check_fits("models:/m@champion", fits | change, plant, 4)
+
+
+def test_the_summary_counts_every_seed_a_failure_with_its_budget() -> None:
+    from pipelines.bench_pilco_pid import summarize
+
+    rows = [
+        {"method": "pilco-pid", "success": True, "rollouts": 7, "interaction_seconds": 40.0},
+        {"method": "pilco-pid", "success": False, "rollouts": 12, "interaction_seconds": 70.0},
+        {"method": "bayes-opt", "success": False, "rollouts": 12, "interaction_seconds": 9.0},
+    ]
+    pilco, bo = summarize(rows)
+    assert pilco == {
+        "method": "pilco-pid", "seeds": 2, "successes": 1, "success_rate": 0.5,
+        "rollouts_mean": 9.5, "rollouts_std": 2.5,
+        "interaction_seconds_mean": 55.0, "interaction_seconds_std": 15.0,
+    }  # fmt: skip
+    assert bo["successes"] == 0 and bo["success_rate"] == 0.0 and bo["rollouts_mean"] == 12.0
