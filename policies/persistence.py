@@ -15,6 +15,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from policies.pid import PIDController, PIDStructure
+from policies.pilco_pid import DYNAMICS_STRUCTURE
 from sysid.gp import GPPosterior
 from sysid.narx import GPNARX
 from sysid.persistence import write_folder
@@ -68,8 +69,7 @@ def load_dynamics(directory: str | Path) -> SavedDynamics:
     try:
         tensors = load_file(str(weights))
         layout = spec["layout"]
-        model = GPNARX(layout["history_u"], layout["history_y"], target="change", linear=True,
-                       standardize=True)  # fmt: skip
+        model = GPNARX(layout["history_u"], layout["history_y"], **DYNAMICS_STRUCTURE)  # type: ignore[arg-type]
         state = {k: tensors[f"posterior.{k}"] for k in GPPosterior.__dataclass_fields__}
         model.load_state_tensors(state | {k: tensors[k] for k in ("linear", "bias")}, 0, 0)
         model.last_jitter = spec["jitter"]

@@ -159,12 +159,16 @@ def fit_dynamics(rollouts: list[Rollout], config: PilcoPidConfig) -> GPNARX:
     return model
 
 
+DYNAMICS_STRUCTURE = {"target": "change", "linear": True, "standardize": True}
+"""PILCO-PID's GP-NARX options (thesis Sec. 4.3.1), also what a saved model is loaded with."""
+
+
 def dynamics_model(config: PilcoPidConfig) -> GPNARX:
-    """The untrained GP-NARX of :func:`fit_dynamics` (also what a saved one is loaded into)."""
+    """The untrained GP-NARX of :func:`fit_dynamics`."""
     return GPNARX(
         config.history_u, config.history_y, num_inducing=config.num_inducing,
-        num_steps=config.gp_steps, snr_max=500.0, lengthscale_max=100.0, target="change",
-        linear=True, standardize=True, seed=config.seed,
+        num_steps=config.gp_steps, snr_max=500.0, lengthscale_max=100.0, seed=config.seed,
+        **DYNAMICS_STRUCTURE,  # type: ignore[arg-type]
     )  # fmt: skip
 
 
