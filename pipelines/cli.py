@@ -439,11 +439,12 @@ def bench_pilco_pid_command(
         _fail(error)
     for entry in result["summary"]:
         console.print(
-            f"{entry['method']}: {entry['successes']}/{entry['seeds']} seeds succeeded; rollouts "
-            f"to success {entry['rollouts_to_success_mean']}, interaction s "
-            f"{entry['interaction_seconds_mean']}",
-            highlight=False,
-        )
+            f"{entry['method']}: {entry['successes']}/{entry['seeds']} seeds succeeded; over all "
+            f"seeds (a failure with its budget) rollouts {entry['rollouts_mean']:.1f} "
+            f"({entry['rollouts_std']:.1f}), interaction s {entry['interaction_seconds_mean']:.1f} "
+            f"({entry['interaction_seconds_std']:.1f})",
+            highlight=False, soft_wrap=True,
+        )  # fmt: skip
     console.print(f"wrote {json_path} and figures; runs in MLflow", soft_wrap=True)
 
 

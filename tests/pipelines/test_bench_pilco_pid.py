@@ -17,10 +17,18 @@ def test_benchmark_rows_figures_store_and_runs(tmp_path: Path, own_tracking_stor
     import mlflow
 
     out, store = tmp_path / "pid.json", tmp_path / "store"
-    result = bench_pilco_pid(
-        "double-integrator", [1], str(out), str(store), ["pilco-pid", "bayes-opt"], 4
-    )
-    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    command = ["bench", "pilco-pid", "--plant", "double-integrator", "--seeds", "1",
+               "--iterations", "4", "--json", str(out), "--store", str(store)]  # fmt: skip
+    printed = CliRunner().invoke(app, command)
+    assert printed.exit_code == 0, printed.output
+    result = json.loads(out.read_text())
+    for s in result["summary"]:  # what it prints is the summary it wrote
+        line = (
+            f"{s['method']}: {s['successes']}/1 seeds succeeded; over all seeds (a failure with "
+            f"its budget) rollouts {s['rollouts_mean']:.1f} ({s['rollouts_std']:.1f}), "
+            f"interaction s {s['interaction_seconds_mean']:.1f} (0.0)"
+        )
+        assert line in printed.output
     rows = {r["method"]: r for r in result["rows"]}
     pilco = rows["pilco-pid"]
     assert pilco["success"] and pilco["rollouts_to_success"] == 4 + pilco["iterations"]
