@@ -137,7 +137,9 @@ def _selection(columns: list[int], size: int, dtype: torch.dtype) -> Tensor:
     return out
 
 
-def _joined(mean: Tensor, cov: Tensor, new_mean: Tensor, new_cov: Tensor, cross: Tensor):  # type: ignore[no-untyped-def]
+def _joined(
+    mean: Tensor, cov: Tensor, new_mean: Tensor, new_cov: Tensor, cross: Tensor
+) -> tuple[Tensor, Tensor]:
     """The joint of ``(w, z)`` from ``w``'s moments, ``z``'s and ``Cov(w, z)``."""
     return torch.cat([mean, new_mean]), torch.cat(
         [torch.cat([cov, cross], 1), torch.cat([cross.T, new_cov], 1)]

@@ -6,21 +6,13 @@ import numpy as np
 import torch
 
 from policies.cost import expected_saturating_cost, saturating_cost
+from tests.gaussians import random_gaussian
 
 Q = torch.diag(torch.tensor([1 / 0.2**2, 1 / 0.02**2], dtype=torch.float64))  # eq. 55's Q
 
 
-def _gaussian(seed: int, dim: int, scale: float) -> tuple[torch.Tensor, torch.Tensor]:
-    rng = np.random.default_rng(seed)
-    root = rng.standard_normal((dim, dim)) * scale
-    return (
-        torch.as_tensor(rng.standard_normal(dim) * scale),
-        torch.as_tensor(root @ root.T + 1e-4 * np.eye(dim)),
-    )
-
-
 def test_expected_cost_matches_monte_carlo() -> None:
-    mean, cov = _gaussian(0, 2, 0.03)
+    mean, cov = random_gaussian(0, 2, 0.03)
     target = torch.tensor([0.01, -0.005], dtype=torch.float64)
     closed = float(expected_saturating_cost(mean, cov, target, Q))
     rng = np.random.default_rng(1)
@@ -31,7 +23,7 @@ def test_expected_cost_matches_monte_carlo() -> None:
 
 
 def test_expected_cost_gradient_matches_finite_differences() -> None:
-    mean, cov = _gaussian(2, 3, 0.05)
+    mean, cov = random_gaussian(2, 3, 0.05)
     weight = torch.diag(torch.tensor([25.0, 4.0, 0.0], dtype=torch.float64))  # singular W
     target = torch.zeros(3, dtype=torch.float64)
     mean.requires_grad_(True)

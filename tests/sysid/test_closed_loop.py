@@ -8,24 +8,16 @@ import pytest
 import torch
 
 from sysid.closed_loop import LinearFeedback, clip_moments, closed_loop
+from tests.gaussians import random_gaussian
 
 F64 = torch.float64
-
-
-def _gaussian(seed: int, dim: int, scale: float) -> tuple[torch.Tensor, torch.Tensor]:
-    rng = np.random.default_rng(seed)
-    root = rng.standard_normal((dim, dim)) * scale
-    return (
-        torch.as_tensor(rng.standard_normal(dim) * scale),
-        torch.as_tensor(root @ root.T + 1e-4 * np.eye(dim)),
-    )
 
 
 @pytest.mark.parametrize(
     ("scale", "between"), [(0.3, 0.01), (1.5, 0.05), (4.0, 0.2)]
 )  # barely, partly and mostly saturated
 def test_clip_moments_match_monte_carlo(scale: float, between: float) -> None:
-    mean, cov = _gaussian(3, 2, scale)
+    mean, cov = random_gaussian(3, 2, scale)
     limit = torch.tensor([3.0, 2.0], dtype=torch.float64)
     out_mean, out_cov, factor = clip_moments(mean, cov, limit)
     rng = np.random.default_rng(4)
@@ -59,7 +51,7 @@ def test_a_deterministic_command_is_clipped_exactly_with_finite_gradients() -> N
 
 
 def test_clip_moments_gradients_match_finite_differences() -> None:
-    mean, cov = _gaussian(5, 2, 2.0)
+    mean, cov = random_gaussian(5, 2, 2.0)
     limit = torch.tensor([3.0, 2.0], dtype=torch.float64)
     mean.requires_grad_(True)
     cov.requires_grad_(True)
