@@ -81,13 +81,20 @@ def test_an_interrupt_inside_a_store_call_still_ends_the_runs_killed(
             armed = False
             raise KeyboardInterrupt
 
+    progress = [0]  # nested runs the loop has finished
+
     def interrupt(stop: threading.Event) -> None:
         nonlocal armed
         stop.wait(random.uniform(0.05, 0.5))
-        while not stop.is_set():  # again only if Python lost it (raised in a __del__)
+        while not stop.is_set():
             armed = True
             os.kill(os.getpid(), signal.SIGINT)
+            seen = progress[0]
             stop.wait(2.0)
+            # again only if Python lost it (raised in a __del__): the loop still runs; a
+            # slow handling of the one it got (a loaded machine) must not get a second
+            while not stop.is_set() and progress[0] == seen:
+                stop.wait(0.5)
 
     previous = signal.signal(signal.SIGINT, one_interrupt)
     try:
@@ -101,6 +108,7 @@ def test_an_interrupt_inside_a_store_call_still_ends_the_runs_killed(
                     for step in range(100_000):
                         with tracked_run(experiment_id=experiment, nested=True):
                             mlflow.log_param("step", step)
+                        progress[0] += 1
             finally:
                 stop.set()
                 sender.join()
