@@ -48,6 +48,7 @@ from torch.distributions import constraints
 from sysid.closed_loop import LinearFeedback, closed_loop
 from sysid.evaluate import pooled_rmse
 from sysid.gp import GPPosterior, SquaredExponential, jitter_cholesky
+from sysid.gp.fused_simulation import fused_free_simulation, supports
 from sysid.gp.sparse import Callback
 from sysid.narx import GPNARX, gp_step
 from sysid.simulate import Predictive, Recording, free_simulation
@@ -237,6 +238,12 @@ class MSGP(PyroModule):
     def _simulate(
         self, posterior: GPPosterior, u: Tensor, y_init: Tensor, policy: Policy | None = None
     ) -> Predictive:
+        if policy is None and supports(posterior, self.history_y):
+            return fused_free_simulation(
+                posterior, u, y_init, self.history_u, self.history_y,
+                feedback_noise=self.process_noise, output_noise=self.obs_noise,
+                init_var=self.obs_noise,
+            )  # fmt: skip
         if policy is None:
             return free_simulation(
                 gp_step(posterior), u, y_init, self.history_u, self.history_y,

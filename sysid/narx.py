@@ -28,6 +28,7 @@ import torch
 from torch import Tensor
 
 from sysid.gp import GPPosterior, MomentMatcher, SparseGP
+from sysid.gp.fused_simulation import fused_free_simulation, supports
 from sysid.gp.sparse import Callback
 from sysid.simulate import Predictive, Recording, Step, free_simulation, regressors
 
@@ -217,6 +218,14 @@ class GPNARX:
             raise RuntimeError("GPNARX.simulate before fit")
         if propagation not in ("moment-matching", "mean"):
             raise ValueError(f"propagation '{propagation}' is not 'moment-matching' or 'mean'")
+        no_noise = torch.zeros_like(self.posterior.noise)
+        linear, bias = self.output_map()
+        fused = propagation == "moment-matching" and linear is None and bias is None
+        if fused and supports(self.posterior, self.history_y):
+            return fused_free_simulation(
+                self.posterior, u, y_init, self.history_u, self.history_y,
+                feedback_noise=self.posterior.noise, output_noise=no_noise, init_var=no_noise,
+            )  # fmt: skip
         return free_simulation(
             self.step(),
             u,
@@ -224,7 +233,7 @@ class GPNARX:
             self.history_u,
             self.history_y,
             feedback_noise=self.posterior.noise,
-            output_noise=torch.zeros_like(self.posterior.noise),
+            output_noise=no_noise,
             propagate_uncertainty=propagation == "moment-matching",
         )
 

@@ -116,8 +116,10 @@ def test_closed_loop_trajectories_enter_the_likelihood_through_the_policy() -> N
         model.simulate(u, y[: model.lag], policy=silent),
         model.simulate(zero, y[: model.lag]),
     )
-    torch.testing.assert_close(closed.mean, opened.mean, rtol=1e-12, atol=1e-14)
-    torch.testing.assert_close(closed.var, opened.var, rtol=1e-12, atol=1e-14)
+    # the open loop runs the fused simulation: the same algebra rounded in another order, and
+    # the variance is a difference of O(1) second moments
+    torch.testing.assert_close(closed.mean, opened.mean, rtol=1e-9, atol=1e-11)
+    torch.testing.assert_close(closed.var, opened.var, rtol=1e-9, atol=1e-11)
 
 
 def test_validation_picks_the_step_count_with_the_best_held_out_tails() -> None:
