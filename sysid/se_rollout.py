@@ -1,14 +1,14 @@
-r"""PR-SSM's latent rollout with SE-ARD transitions as one autograd function.
+r"""PR-SSM's latent rollout with SE-ARD transitions as one autograd function, compiled.
 
 Under autograd a training step records and replays some 60 small operations per time step
-of the rollout. Here the forward pass is a plain loop of about 20 operations per time step
-that keeps what the backward pass needs (``k``, ``k K^{-1}``, ``eps / 2 sd``), and the
-backward pass is the adjoint recursion written out in about 15, accumulating the gradients
-of the time-invariant quantities (``K^{-1} z``, ``K^{-1}``, the kernel's weights) as it
-goes. It computes what the autograd graph of
+of the rollout, each a pass over ``(Dx, S B, P)`` tensors. Here the forward pass is one
+compiled loop (numba) that fuses the elementwise work per time step around two matrix
+products per latent dimension and keeps what the backward pass needs (``k``,
+``k K^{-1}``, ``eps / 2 sd``); the backward pass is the adjoint recursion written out,
+accumulating the gradients of the time-invariant quantities (``K^{-1} z``, ``K^{-1}``, the
+kernel's weights) as it goes. It computes what the autograd graph of
 :meth:`sysid.prssm.TransitionModel.rollout_autograd` computes (checked to 1e-10 relative
-at float64 in ``tests/sysid/test_se_rollout.py``); measured, a training step at the
-reference configuration takes about half the time (README, Measured: speed).
+at float64 in ``tests/sysid/test_se_rollout.py``; timings in README, Measured: speed).
 
 The SE kernel is linear in the features ``F = [f, f^2]`` of ``f = [x_t, u_t]``: with
 ``lambda_d = 1 / l_d^2``,
@@ -32,13 +32,147 @@ from __future__ import annotations
 
 from typing import Any
 
+import numba
+import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch import Tensor
+
+Array = NDArray[Any]
+
+_compiled = numba.njit(cache=True, error_model="numpy")
+
+
+@_compiled
+def _forward(
+    x1: Array, inputs: Array, noise: Array, weights: Array, offset: Array,
+    log_variance: Array, variance: Array, alpha: Array, precision: Array,
+    process_noise: Array, states: Array, features: Array, k_all: Array, kq_all: Array,
+    half_noise_by_sd: Array, masked: Array, sd_all: Array, clamped: NDArray[np.bool_],
+) -> None:  # fmt: skip
+    """The loop of :class:`SERollout` (module docstring), into the buffers of
+    :func:`_buffers`: the states ``(T, Dx, M)`` and what the adjoint needs: ``F``, ``k``,
+    ``k K^{-1}``, ``eps / 2 sd`` (the sqrt's adjoint), the same where ``v >= 0`` and else 0
+    (clamp_min's), ``sd`` and where ``log k`` was clamped (``clamped`` comes all False)."""
+    dx, trajectories = x1.shape
+    samples, inducing = alpha.shape[1], alpha.shape[2]
+    steps, du = noise.shape[0], inputs.shape[2]
+    d = dx + du
+    per_sample = trajectories // samples
+    states[0] = x1
+    for t in range(steps):
+        for m in range(trajectories):
+            for j in range(dx):
+                features[t, m, j] = states[t, j, m]
+                features[t, m, d + j] = states[t, j, m] ** 2
+            for j in range(du):
+                features[t, m, dx + j] = inputs[t, m, j]
+                features[t, m, d + dx + j] = inputs[t, m, j] ** 2
+        log_k = k_all[t]
+        for e in range(dx):
+            log_k[e] = features[t] @ weights[e]
+            for m in range(trajectories):
+                for p in range(inducing):
+                    value = log_k[e, m, p] + offset[e, p]
+                    if value > log_variance[e]:  # rounding, at an inducing input
+                        value = log_variance[e]
+                        clamped[t, e, m, p] = True
+                    log_k[e, m, p] = value
+        with numba.objmode():  # numpy's vectorized exp (numba's own is scalar)
+            np.exp(log_k, out=log_k)
+        for e in range(dx):
+            kq_all[t, e] = k_all[t, e] @ precision[e]
+            for m in range(trajectories):
+                k, kq, a = k_all[t, e, m], kq_all[t, e, m], alpha[e, m // per_sample]
+                var, shift = variance[e], 0.0
+                for p in range(inducing):
+                    var -= kq[p] * k[p]
+                    shift += k[p] * a[p]
+                sd = np.sqrt(max(var, 0.0) + process_noise[e])
+                sd_all[t, e, m] = sd
+                half_noise_by_sd[t, e, m] = noise[t, e, m] / (2 * sd)
+                masked[t, e, m] = half_noise_by_sd[t, e, m] if var >= 0 else 0.0
+                states[t + 1, e, m] = states[t, e, m] + shift + sd * noise[t, e, m]
+
+
+@_compiled
+def _backward(
+    grad_states: Array, features: Array, k_all: Array, kq_all: Array, half_noise_by_sd: Array,
+    masked: Array, sd_all: Array, clamped: NDArray[np.bool_], weights: Array, alpha: Array,
+    precision: Array,
+) -> tuple[Array, Array, Array, Array, Array, Array, Array, Array, Array]:  # fmt: skip
+    """The adjoint recursion of :func:`_forward`: the gradients of ``x1``, the noise, the
+    kernel's weights and offsets, ``log sigma^2``, ``sigma^2``, ``alpha``, ``K^{-1}`` and
+    ``sigma_x^2``."""
+    steps, dx, trajectories, inducing = k_all.shape
+    samples, d = alpha.shape[1], features.shape[2] // 2
+    per_sample = trajectories // samples
+    dtype = k_all.dtype
+    g_log_variance, g_variance = np.zeros(dx, dtype), np.zeros(dx, dtype)
+    g_process_noise = np.zeros(dx, dtype)
+    g_weights, g_offset = np.zeros_like(weights), np.zeros((dx, inducing), dtype)
+    g_alpha, g_precision = np.zeros_like(alpha), np.zeros_like(precision)
+    g_noise = np.empty_like(sd_all)
+    g_log_k = np.empty((trajectories, inducing), dtype)
+    weighted_k = np.empty((trajectories, inducing), dtype)
+    gx = grad_states[steps].copy()
+    for t in range(steps - 1, -1, -1):
+        g_features = np.zeros((trajectories, 2 * d), dtype)
+        for e in range(dx):
+            k, kq = k_all[t, e], kq_all[t, e]
+            for m in range(trajectories):
+                g_next = gx[e, m]  # the adjoint of x_{t+1}
+                g_var = g_next * masked[t, e, m]
+                g_variance[e] += g_var
+                g_process_noise[e] += g_next * half_noise_by_sd[t, e, m]
+                g_noise[t, e, m] = g_next * sd_all[t, e, m]
+                a = alpha[e, m // per_sample]
+                for p in range(inducing):
+                    g = (g_next * a[p] - 2 * g_var * kq[m, p]) * k[m, p]
+                    if clamped[t, e, m, p]:  # clamp_max's adjoint goes to its bound
+                        g_log_variance[e] += g
+                        g = 0.0
+                    g_log_k[m, p] = g
+                    weighted_k[m, p] = g_var * k[m, p]
+                    g_alpha[e, m // per_sample, p] += g_next * k[m, p]
+            g_precision[e] -= weighted_k.T @ k
+            g_weights[e] += features[t].T @ g_log_k
+            g_offset[e] += g_log_k.sum(axis=0)
+            g_features += g_log_k @ weights[e].T
+        for e in range(dx):
+            for m in range(trajectories):
+                g_x = g_features[m, e] + 2 * features[t, m, e] * g_features[m, d + e]
+                gx[e, m] += g_x + grad_states[t, e, m]
+    return (gx, g_noise, g_weights, g_offset, g_log_variance, g_variance, g_alpha,
+            g_precision, g_process_noise)  # fmt: skip
+
+
+def _buffers(
+    dx: int, trajectories: int, inducing: int, steps: int, du: int, dtype: np.dtype[Any]
+) -> list[NDArray[Any]]:
+    """The arrays :func:`_forward` fills, allocated by numpy: it asks for huge pages, where
+    numba's allocator takes 4 KiB pages and faults on each (measured: 30 ms of a 45 ms
+    forward pass at the reference configuration)."""
+    per_step = (steps, dx, trajectories)  # steps: transitions
+    return [
+        np.empty((steps + 1, dx, trajectories), dtype),
+        np.empty((steps, trajectories, 2 * (dx + du)), dtype),  # [x, u, x^2, u^2]
+        np.empty((*per_step, inducing), dtype),
+        np.empty((*per_step, inducing), dtype),
+        np.empty(per_step, dtype),
+        np.empty(per_step, dtype),
+        np.empty(per_step, dtype),
+        np.zeros((*per_step, inducing), np.bool_),
+    ]
+
+
+def _numpy(tensor: Tensor) -> NDArray[Any]:
+    return np.ascontiguousarray(tensor.detach().numpy())
 
 
 class SERollout(torch.autograd.Function):
     """``apply(x1, inputs, noise, weights, offset, log_variance, variance, alpha, precision,
-    process_noise)``: the loop of :func:`se_rollout` on its prepared arguments."""
+    process_noise)``: the loop of :func:`se_rollout` on its prepared arguments, compiled."""
 
     @staticmethod
     def forward(
@@ -54,90 +188,20 @@ class SERollout(torch.autograd.Function):
         precision: Tensor,
         process_noise: Tensor,
     ) -> Tensor:
-        (dx, trajectories), (samples, inducing), steps = x1.shape, alpha.shape[1:], len(noise)
-        du = inputs.shape[-1]
-        d = dx + du
-        features = x1.new_empty(steps, trajectories, 2 * d)  # [x, u, x^2, u^2]
-        features[..., dx:d] = inputs[:steps]
-        torch.square(inputs[:steps], out=features[..., d + dx :])
-        k_all = x1.new_empty(steps, dx, trajectories, inducing)
-        kq_all = torch.empty_like(k_all)
-        states = x1.new_empty(steps + 1, dx, trajectories)
-        states[0] = x1
-        half_noise_by_sd = torch.empty_like(noise)  # (eps / 2 sd): the sqrt's adjoint
-        masked = torch.empty_like(noise)  # the same where v >= 0 (clamp_min's adjoint), else 0
-        sd_all = torch.empty_like(noise) if ctx.needs_input_grad[2] else None
-        clamped: list[Tensor | None] = []
-        max_log_k = log_variance[:, None, None]
-        by_sample = (dx * samples, -1, inducing)
-        alpha_columns = alpha.reshape(dx * samples, inducing, 1)
-        for t in range(steps):
-            x_t = states[t].T  # (M, Dx)
-            features[t, :, :dx] = x_t
-            torch.square(x_t, out=features[t, :, d : d + dx])
-            log_k = torch.baddbmm(offset[:, None, :], features[t].expand(dx, -1, -1), weights)
-            over = None  # entries above sigma^2 (rounding, at an inducing input): clamped
-            if bool((log_k.amax((1, 2)) > log_variance).any()):
-                over = log_k > max_log_k
-                log_k = torch.minimum(log_k, max_log_k)
-            clamped.append(over)
-            k = torch.exp(log_k, out=k_all[t])  # (Dx, M, P)
-            kq = torch.bmm(k, precision, out=kq_all[t])
-            var = variance[:, None] - torch.linalg.vecdot(kq, k)  # (Dx, M)
-            shift = torch.bmm(k.view(by_sample), alpha_columns).view(dx, trajectories)
-            sd = (var.clamp_min(0.0) + process_noise[:, None]).sqrt_()
-            if sd_all is not None:
-                sd_all[t] = sd
-            torch.div(noise[t], 2 * sd, out=half_noise_by_sd[t])
-            torch.mul(half_noise_by_sd[t], var >= 0, out=masked[t])
-            torch.addcmul(states[t] + shift, sd, noise[t], out=states[t + 1])
-        ctx.save_for_backward(states, features, k_all, kq_all, half_noise_by_sd, masked,
-                              weights, alpha, precision)  # fmt: skip
-        ctx.clamped, ctx.sd_all, ctx.input_dim = clamped, sd_all, du
-        return states
+        arrays = [_numpy(a) for a in (x1, inputs, noise, weights, offset, log_variance,
+                                      variance, alpha, precision, process_noise)]  # fmt: skip
+        dx, trajectories = x1.shape
+        sizes = (dx, trajectories, alpha.shape[2], noise.shape[0], inputs.shape[2])
+        states, *saved = _buffers(*sizes, arrays[0].dtype)
+        _forward(*arrays, states, *saved)  # type: ignore[call-arg]  # (the lists match its signature)
+        ctx.saved = (*saved, arrays[3], arrays[7], arrays[8])  # with weights, alpha, precision
+        return torch.from_numpy(states)
 
     @staticmethod
     def backward(ctx: Any, grad_states: Tensor) -> tuple[Tensor | None, ...]:
-        states, features, k_all, kq_all, half_noise_by_sd, masked, weights, alpha, precision = (
-            ctx.saved_tensors
-        )
-        steps, dx, _, inducing = k_all.shape
-        samples, d = alpha.shape[1], dx + ctx.input_dim
-        g_log_variance = states.new_zeros(dx)
-        g_weights = torch.zeros_like(weights)
-        g_offset = states.new_zeros(dx, inducing)
-        g_alpha = states.new_zeros(dx * samples, 1, inducing)
-        g_precision = torch.zeros_like(precision)
-        weights_t = weights.transpose(-1, -2)  # (Dx, P, 2D)
-        alpha_rows = alpha[:, :, None, :]  # (Dx, S, 1, P)
-        by_sample = (dx * samples, -1, inducing)
-        g_next: list[Tensor] = []  # adjoint of x_{t+1}, newest first
-        g_var_sum = states.new_zeros(dx)
-        grad_states = grad_states.contiguous()  # the rollout's output is used permuted
-        gx = grad_states[steps]
-        for t in reversed(range(steps)):
-            k, kq = k_all[t], kq_all[t]
-            g_next.append(gx)
-            g_var = gx * masked[t]  # adjoint of v_t
-            g_var_sum += g_var.sum(-1)
-            g_log_k = (gx.reshape(dx, samples, -1, 1) * alpha_rows).view_as(k)
-            g_log_k.addcmul_(g_var[..., None], kq, value=-2.0).mul_(k)  # through exp
-            if (over := ctx.clamped[t]) is not None:  # clamp_max's adjoint goes to its bound
-                g_log_variance += (g_log_k * over).sum((1, 2))
-                g_log_k.masked_fill_(over, 0.0)
-            g_alpha.baddbmm_(gx.reshape(dx * samples, 1, -1), k.view(by_sample))
-            g_precision.baddbmm_((k * g_var[..., None]).transpose(-1, -2), k, alpha=-1.0)
-            g_weights.baddbmm_(features[t].T.expand(dx, -1, -1), g_log_k)
-            g_offset += g_log_k.sum(1)
-            g_features = torch.bmm(g_log_k, weights_t).sum(0)  # (M, 2D)
-            g_x = torch.addcmul(g_features[:, :dx], features[t, :, :dx], g_features[:, d : d + dx],
-                                value=2.0)  # fmt: skip
-            gx = gx + g_x.T + grad_states[t]
-        g_next_all = torch.stack(g_next[::-1])  # (T-1, Dx, M)
-        g_process_noise = (g_next_all * half_noise_by_sd).sum((0, 2))
-        g_noise = g_next_all * ctx.sd_all if ctx.sd_all is not None else None
-        return (gx, None, g_noise, g_weights, g_offset, g_log_variance, g_var_sum,
-                g_alpha.view_as(alpha), g_precision, g_process_noise)  # fmt: skip
+        grads = [torch.from_numpy(g) for g in _backward(_numpy(grad_states), *ctx.saved)]
+        g_x1, g_noise, *rest = (g.to(grad_states.dtype) for g in grads)
+        return (g_x1, None, g_noise if ctx.needs_input_grad[2] else None, *rest)
 
 
 def se_rollout(
