@@ -95,3 +95,35 @@ def test_only_single_output_float64_models_with_fed_back_outputs_take_the_fused_
     assert supports(random_posterior(0, 3, 1), history_y=2)
     assert not supports(random_posterior(0, 3, 2), history_y=2)
     assert not supports(random_posterior(0, 3, 1), history_y=0)
+
+
+def test_msgp_and_gp_narx_simulate_through_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    import sysid.msgp
+    import sysid.narx
+    from sysid.msgp import MSGP
+    from sysid.narx import GPNARX
+    from tests.sysid.test_narx import linear_system
+
+    calls: list[str] = []
+
+    def counted(module: str) -> object:
+        def call(*args: object, **kwargs: object) -> object:
+            calls.append(module)
+            return fused_free_simulation(*args, **kwargs)  # type: ignore[arg-type]
+
+        return call
+
+    monkeypatch.setattr(sysid.msgp, "fused_free_simulation", counted("msgp"))
+    monkeypatch.setattr(sysid.narx, "fused_free_simulation", counted("narx"))
+    u, y = linear_system(60, 3, noise=0.05)
+    narx = GPNARX(2, 2, num_inducing=10, num_steps=20)
+    narx.fit([(u, y)])
+    assert narx.posterior is not None
+    fused = narx.simulate(u, y[:2])
+    torch_path = free_simulation(narx.step(), u, y[:2], 2, 2, feedback_noise=narx.posterior.noise,
+                                 output_noise=torch.zeros(1, dtype=torch.float64))  # fmt: skip
+    torch.testing.assert_close(fused.mean, torch_path.mean, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(fused.var, torch_path.var, rtol=1e-9, atol=1e-12)
+    msgp = MSGP(1, 1, num_inducing=10, num_steps=2, init_steps=10)
+    msgp.fit([(u, y)])
+    assert calls.count("narx") == 1 and calls.count("msgp") == 2  # one per Adam step
