@@ -238,13 +238,13 @@ class MSGP(PyroModule):
     def _simulate(
         self, posterior: GPPosterior, u: Tensor, y_init: Tensor, policy: Policy | None = None
     ) -> Predictive:
-        if policy is None and supports(posterior, self.history_y):
-            return fused_free_simulation(
-                posterior, u, y_init, self.history_u, self.history_y,
-                feedback_noise=self.process_noise, output_noise=self.obs_noise,
-                init_var=self.obs_noise,
-            )  # fmt: skip
         if policy is None:
+            if supports(posterior, self.history_y):
+                return fused_free_simulation(
+                    posterior, u, y_init, self.history_u, self.history_y,
+                    feedback_noise=self.process_noise, output_noise=self.obs_noise,
+                    init_var=self.obs_noise,
+                )  # fmt: skip
             return free_simulation(
                 gp_step(posterior), u, y_init, self.history_u, self.history_y,
                 feedback_noise=self.process_noise, output_noise=self.obs_noise,
