@@ -23,7 +23,7 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from pipelines.figures import write_html
 from pipelines.liveness import mark_stale_runs, tracked_run
 from pipelines.partial import resumable_run
-from pipelines.policy_registry import register_iteration
+from pipelines.policy_registry import dynamics_layout, register_iteration
 from pipelines.runners import Runner, one_torch_thread, task_runner
 from pipelines.tracking import git_commit, log_dataset_input, use_tracking_store
 from policies.bo_pid import tune_by_bayesian_optimization
@@ -170,10 +170,10 @@ def hand_over_models(
     """Each iteration's dynamics model and controller, ready to register, and the number of
     rollouts the model was trained on."""
     held_dt = make_plant(plant, seed).dt * config.hold
-    layout = {
-        "plant": plant, "history_y": config.history_y, "history_u": config.history_u,
-        "hold": config.hold, "dt": held_dt, "rollouts_dataset": f"{plant}-pilco-pid-seed{seed}",
-    }  # fmt: skip
+    layout = dynamics_layout(
+        plant, (config.history_y, config.history_u), config.hold, held_dt,
+        f"{plant}-pilco-pid-seed{seed}",
+    )  # fmt: skip
     limit = make_plant(plant, seed).command_limit
     out = []
     before = len(result.rollouts) - len(result.iterations)  # the random ones

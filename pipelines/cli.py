@@ -732,7 +732,8 @@ def demo(
     ),
 ) -> None:
     """The main job on embedded defaults: ingest the catalog, train every model family on
-    two datasets with a small budget, register them in MLflow and write a report."""
+    two datasets with a small budget, hand a registered cart-pole model to PILCO-PID, train
+    a DD-OPG policy, register everything in MLflow and write a report."""
     import subprocess
 
     from sysid.models import MODEL_NAMES
@@ -767,7 +768,29 @@ def demo(
     if verify.returncode != 0:
         errors.print(verify.stderr, markup=False)
         _fail(RuntimeError("a registered champion did not reproduce its logged RMSE"))
-    report = write_report(out / "report.html", result, out / "demo-figures", champions(), checks)
+    from pipelines.demo import DDOPG_ENV, PLANT, run_policy_stage
+
+    console.print(
+        f"policies: PILCO-PID on {PLANT} from a registered GP-NARX, then DD-OPG on {DDOPG_ENV}"
+    )
+    policy = run_policy_stage(store, out / "demo-policy-figures")
+    tuned, ddopg = policy["tuned"], policy["ddopg"]
+    console.print(
+        f"PILCO-PID from {policy['identified']['model_uri']}: "
+        f"{'balanced' if tuned['success'] else 'not balanced'} after {tuned['iterations']} "
+        f"iteration(s), registered {tuned['controller']}; balances pushes up to "
+        f"{policy['trials']['largest_push']} rad/s",
+        highlight=False, soft_wrap=True,
+    )  # fmt: skip
+    console.print(
+        f"DD-OPG on {ddopg['env']}: final return {ddopg['final_return']:.1f} after "
+        f"{ddopg['env_steps']} steps, registered {ddopg['registered']}",
+        highlight=False, soft_wrap=True,
+    )  # fmt: skip
+    report = write_report(
+        out / "report.html", result, out / "demo-figures", champions(), checks, policy,
+        out / "demo-policy-figures",
+    )  # fmt: skip
     console.print(f"report: {report.absolute()}", soft_wrap=True, highlight=False)
 
 

@@ -108,6 +108,43 @@ def column_signature(inputs: list[str], outputs: list[str], optional: tuple[str,
     return ModelSignature(inputs=Schema(cols), outputs=Schema(outs))
 
 
+def dynamics_layout(
+    plant: str, history: tuple[int, int], hold: int, dt: float, dataset: str
+) -> dict[str, Any]:
+    """What a PILCO-PID dynamics model needs beside its weights: the plant, the NARX
+    ``history`` ``(L_y, L_u)``, the controller's ``hold`` and period ``dt``, and the dataset
+    of the rollouts it was trained on."""
+    return {
+        "plant": plant, "history_y": history[0], "history_u": history[1], "hold": hold,
+        "dt": dt, "rollouts_dataset": dataset,
+    }  # fmt: skip
+
+
+def register_dynamics(
+    plant: Plant, dynamics: SavedDynamics, experienced_cost: float | None, run_id: str,
+    iteration: int, lineage: dict[str, str],
+) -> tuple[str, bool]:  # fmt: skip
+    """Log and register a dynamics model as ``<plant>-gp-narx`` (in the active run); without
+    ``experienced_cost`` (no controller was tuned on it yet) it never becomes champion.
+
+    Returns:
+        (version, became champion).
+    """
+    inputs, outputs = [s.name for s in plant.inputs], [s.name for s in plant.outputs]
+    layout = dynamics.layout | {"inputs": inputs, "outputs": outputs}
+    with tempfile.TemporaryDirectory(prefix="deft-dynamics-") as folder:
+        saved = save_dynamics(SavedDynamics(dynamics.model, layout), Path(folder) / "dynamics")
+        y_cols, u_cols = _columns(outputs, "y"), _columns(inputs, "u")
+        signature = column_signature(
+            u_cols + y_cols, [f"{k}.{c}" for k in ("mean", "std") for c in y_cols]
+        )
+        uri = log_deft_model(
+            "pilco_dynamics", saved, signature, name=f"dynamics-iteration-{iteration}"
+        )
+    name = f"{plant.name}-gp-narx"
+    return register(uri, name, experienced_cost, run_id, score=COST_TAG, lineage=lineage)
+
+
 def register_iteration(
     plant: Plant,
     dynamics: SavedDynamics,
@@ -129,31 +166,22 @@ def register_iteration(
     """
     import json
 
+    dyn_name, pol_name = f"{plant.name}-gp-narx", f"{plant.name}-pid"
+    registered = {
+        dyn_name: register_dynamics(plant, dynamics, experienced_cost, run_id, iteration, lineage)
+    }
     inputs, outputs = [s.name for s in plant.inputs], [s.name for s in plant.outputs]
-    layout = dynamics.layout | {"inputs": inputs, "outputs": outputs}
-    registered = {}
     with tempfile.TemporaryDirectory(prefix="deft-pid-") as folder:
-        tmp = Path(folder)
-        dyn_folder = save_dynamics(SavedDynamics(dynamics.model, layout), tmp / "dynamics")
-        y_cols, u_cols = _columns(outputs, "y"), _columns(inputs, "u")
-        dyn_sig = column_signature(
-            u_cols + y_cols, [f"{k}.{c}" for k in ("mean", "std") for c in y_cols]
-        )
-        dyn_uri = log_deft_model(
-            "pilco_dynamics", dyn_folder, dyn_sig, name=f"dynamics-iteration-{iteration}"
-        )
-        pol_folder = save_policy(policy, tmp / "policy")
+        pol_folder = save_policy(policy, Path(folder) / "policy")
         (pol_folder / "channels.json").write_text(
             json.dumps({"inputs": inputs, "outputs": outputs})
         )
         controlled = [outputs[k] for k in policy.error_index]
-        pol_sig = column_signature(y_cols, u_cols, tuple(_columns(controlled, "goal")))
+        pol_sig = column_signature(
+            _columns(outputs, "y"), _columns(inputs, "u"), tuple(_columns(controlled, "goal"))
+        )
         pol_uri = log_deft_model(
             "policy", pol_folder, pol_sig, name=f"policy-iteration-{iteration}"
-        )
-        dyn_name, pol_name = f"{plant.name}-gp-narx", f"{plant.name}-pid"
-        registered[dyn_name] = register(
-            dyn_uri, dyn_name, experienced_cost, run_id, score=COST_TAG, lineage=lineage
         )
         tuned_on = {"dynamics_model": f"models:/{dyn_name}/{registered[dyn_name][0]}"}
         registered[pol_name] = register(

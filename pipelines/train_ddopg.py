@@ -68,7 +68,8 @@ def train_ddopg(
     config: DdopgConfig | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Collect ``steps`` more environment steps with DD-OPG; returns the outcome.
+    """Collect ``steps`` more environment steps with DD-OPG; returns the outcome (with the
+    ``curve``: every episode's return against the environment steps so far).
 
     Raises:
         ValueError: for a bad environment or budget, or a resume URI that is not a DD-OPG
@@ -125,4 +126,5 @@ def train_ddopg(
         "env_steps": agent.total_steps - start_steps,
         "total_env_steps": agent.total_steps,
         "trajectories": len(agent.buffer),
+        "curve": {"steps": list(curve.steps), "returns": list(curve.returns)},
     }

@@ -1,4 +1,5 @@
-"""The ``tune-pid`` flow: PILCO-PID started from a registered dynamics model.
+"""The ``tune-pid`` flow: PILCO-PID started from a registered dynamics model, and the
+``identify-plant`` flow that registers such a model from white-noise rollouts.
 
 The model's layout names the Parquet dataset of the rollouts it was trained on; those are
 the loop's data, so no random rollouts are run. New rollouts are stored as the dataset
@@ -15,11 +16,17 @@ import numpy as np
 from prefect import flow
 
 from pipelines.liveness import tracked_run
-from pipelines.policy_registry import register_iteration
+from pipelines.policy_registry import dynamics_layout, register_dynamics, register_iteration
 from pipelines.registry import download_deft_artifact
 from pipelines.tracking import git_commit, log_dataset_input, use_tracking_store
 from policies.persistence import SavedDynamics, SavedPolicy, load_dynamics
-from policies.pilco_pid import default_config, run_pilco_pid
+from policies.pilco_pid import (
+    HeldPlant,
+    default_config,
+    fit_dynamics,
+    random_rollouts,
+    run_pilco_pid,
+)
 from policies.plants import make_plant
 from policies.plants.base import Plant, Rollout
 from policies.recording import rollouts_dataset
@@ -68,11 +75,55 @@ def stored_rollouts(store: str, name: str) -> list[Rollout]:
     return [Rollout(e.t, e.u, e.y, terminated=False) for e in dataset.experiments]
 
 
+@flow(name="identify-plant")
+def identify_plant(plant: str, store: str, seed: int = 0) -> dict[str, Any]:
+    """PILCO-PID's random rollouts of the plant (stored as ``<plant>-random-seed<seed>``) and
+    its GP-NARX fitted on them, registered as ``<plant>-gp-narx`` without a score (no
+    controller was tuned on it yet, so it never becomes champion).
+
+    Returns:
+        ``model_uri`` (the new version), ``dataset``, ``rollouts``, ``interaction_seconds``.
+    """
+    import mlflow
+
+    experiment = use_tracking_store()
+    config = default_config(plant, seed)
+    target = make_plant(plant, seed)
+    rollouts = random_rollouts(HeldPlant(target, config.hold), config)
+    name = f"{plant}-random-seed{seed}"
+    history = (config.history_y, config.history_u)
+    written = write_dataset(
+        rollouts_dataset(name, target, rollouts, history, f"white-noise rollouts, seed {seed}"),
+        store,
+    )
+    model = fit_dynamics(rollouts, config)
+    layout = dynamics_layout(plant, history, config.hold, target.dt * config.hold, name)
+    with tracked_run(experiment_id=experiment, run_name=f"identify-{plant}") as run:
+        mlflow.log_params({"plant": plant, "seed": seed, "git_commit": git_commit(),
+                           "rollouts": len(rollouts)})  # fmt: skip
+        log_dataset_input(store, name, written.sha256, "rollouts")
+        lineage = {"dataset": name, "dataset_sha256": written.sha256,
+                   "rollouts": str(len(rollouts))}  # fmt: skip
+        version, _ = register_dynamics(
+            target, SavedDynamics(model, layout), None, run.info.run_id, 0, lineage
+        )
+    return {
+        "model_uri": f"models:/{plant}-gp-narx/{version}", "dataset": name,
+        "rollouts": len(rollouts), "interaction_seconds": float(sum(r.seconds for r in rollouts)),
+    }  # fmt: skip
+
+
 @flow(name="tune-pid")
 def tune_pid(
     plant: str, model_uri: str, store: str, max_iterations: int = 8, seed: int = 0
 ) -> dict[str, Any]:
-    """Optimize, run and refit from the registered model; returns the outcome."""
+    """Optimize, run and refit from the registered model.
+
+    Returns:
+        ``success``, ``iterations``, ``new_rollouts``, ``interaction_seconds`` (of the new
+        rollouts), ``final_gains``, ``curve`` (per iteration: predicted and experienced
+        cost, success) and ``controller`` (the last iteration's registered PID, a URI).
+    """
     import mlflow
 
     experiment = use_tracking_store()  # before the download: the URI resolves in this store
@@ -112,7 +163,7 @@ def tune_pid(
                 "dataset": name, "dataset_sha256": written.sha256,
                 "rollouts": str(len(earlier) + k - 1), "source_model": model_uri,
             }  # fmt: skip
-            register_iteration(
+            registered = register_iteration(
                 target, SavedDynamics(it.model, layout), policy, it.experienced_cost,
                 run.info.run_id, k, lineage,
             )  # fmt: skip
@@ -121,6 +172,12 @@ def tune_pid(
         outcome = {
             "success": result.success, "iterations": len(result.iterations),
             "new_rollouts": len(new), "interaction_seconds": seconds, "final_gains": gains,
+            "curve": [
+                {"iteration": k, "predicted_cost": it.predicted_cost,
+                 "experienced_cost": it.experienced_cost, "success": it.success}
+                for k, it in enumerate(result.iterations, start=1)
+            ],
+            "controller": f"models:/{plant}-pid/{registered[f'{plant}-pid'][0]}",
         }  # fmt: skip
         mlflow.log_metrics({"success": float(result.success), "interaction_seconds": seconds})
     return outcome

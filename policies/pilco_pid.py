@@ -301,6 +301,13 @@ def check_problem(plant: Plant, config: PilcoPidConfig) -> None:
         )
 
 
+def random_rollouts(held: HeldPlant, config: PilcoPidConfig) -> list[Rollout]:
+    """The white-noise rollouts that start the loop (seeded by ``config.seed``)."""
+    rng = np.random.default_rng(config.seed)
+    noise = lambda t, y: rng.normal(0.0, config.random_std, held.command_limit.shape)  # noqa: E731
+    return [run_episode(held, noise) for _ in range(config.random_rollouts)]
+
+
 def run_pilco_pid(
     plant: Plant,
     config: PilcoPidConfig,
@@ -319,12 +326,7 @@ def run_pilco_pid(
     """
     check_problem(plant, config)
     held = HeldPlant(plant, config.hold)
-    rng = np.random.default_rng(config.seed)
-    result = PilcoPidResult(rollouts=list(rollouts or []))
-    if not result.rollouts:
-        for _ in range(config.random_rollouts):
-            noise = lambda t, y: rng.normal(0.0, config.random_std, held.command_limit.shape)  # noqa: E731
-            result.rollouts.append(run_episode(held, noise))
+    result = PilcoPidResult(rollouts=list(rollouts or []) or random_rollouts(held, config))
     gains = torch.zeros(config.structure.num_parameters, dtype=F64)
     if theta is not None:
         gains = torch.as_tensor(theta, dtype=F64)

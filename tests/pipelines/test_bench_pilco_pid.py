@@ -153,3 +153,52 @@ def test_the_summary_counts_every_seed_a_failure_with_its_budget() -> None:
         "interaction_seconds_mean": 55.0, "interaction_seconds_std": 15.0,
     }  # fmt: skip
     assert bo["successes"] == 0 and bo["success_rate"] == 0.0 and bo["rollouts_mean"] == 12.0
+
+
+def test_a_model_from_white_noise_rollouts_is_registered_and_tuned_from(
+    tmp_path: Path, own_tracking_store: str
+) -> None:
+    import mlflow
+
+    from pipelines.report import policy_section
+    from pipelines.tune_pid import identify_plant, tune_pid
+
+    store = tmp_path / "store"
+    identified = identify_plant("double-integrator", str(store), 3)
+    assert identified["model_uri"] == "models:/double-integrator-gp-narx/1"
+    client = mlflow.MlflowClient()
+    version = client.get_model_version("double-integrator-gp-narx", "1")
+    assert version.aliases == []  # no controller was tuned on it: no score, never champion
+    dataset = "double-integrator-random-seed3"
+    assert version.tags["dataset"] == identified["dataset"] == dataset
+    assert version.tags["rollouts"] == "4" == str(len(read_dataset(store, dataset).experiments))
+    assert version.tags["dataset_sha256"] == stored_sha256(store, dataset)
+
+    tuned = tune_pid("double-integrator", identified["model_uri"], str(store), 1, 3)
+    assert [c["iteration"] for c in tuned["curve"]] == list(range(1, tuned["iterations"] + 1))
+    assert tuned["curve"][-1]["success"] == tuned["success"]
+    name, number = tuned["controller"].removeprefix("models:/").split("/")
+    controller = client.get_model_version(name, number)
+    assert controller.tags["source_model"] == identified["model_uri"]
+    assert controller.tags["rollouts"] == str(4 + tuned["iterations"] - 1)
+    # the first iteration optimized on the registered model: its version is the next one
+    first = client.get_model_version("double-integrator-gp-narx", "2")
+    assert first.tags["rollouts"] == "4"
+
+    ddopg = {"env": "cartpole", "first_return": 9.0, "final_return": 99.5, "env_steps": 5012,
+             "registered": "models:/cartpole-ddopg/1"}  # fmt: skip
+    trials = {"largest_push": 0.3, "tracking_survived": True, "tracking_rms": [0.0123, 0.001]}
+    figures = tmp_path / "figures"
+    figures.mkdir()
+    (figures / "cost.html").write_text("<html></html>")
+    page = policy_section(
+        {"identified": identified, "tuned": tuned, "trials": trials, "ddopg": ddopg}, figures
+    )
+    verdict = "balanced" if tuned["success"] else "did not balance"
+    seconds = identified["interaction_seconds"] + tuned["interaction_seconds"]
+    assert f"PILCO-PID {verdict} after {tuned['iterations']} iteration(s), {seconds:.1f} s" in page
+    assert f"registered {tuned['controller']} with Kp = " in page
+    assert page.count("<tr><td>") == tuned["iterations"]
+    assert "pushes up to 0.3 rad/s" in page and "cart RMS error 12.3 mm" in page
+    assert "final return (mean of the last 5) 99.5 after 5012 environment steps" in page
+    assert 'src="figures/cost.html"' in page
