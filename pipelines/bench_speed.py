@@ -139,10 +139,14 @@ def _msgp(store: Path) -> Case:
     recordings, hu, hy = _actuator(store)
 
     def train(steps: int, callback: StepCallback) -> object:
-        model = make_model("msgp", hu, hy, seed=SEED, options={"num_steps": steps})
+        # the final run's steps on all of the data: no selection run before them
+        options = {"num_steps": steps, "validation_fraction": 0.0}
+        model = make_model("msgp", hu, hy, seed=SEED, options=options)
         return model.fit(recordings, callback=callback)
 
-    configuration = model_configuration("msgp", hu, hy, seed=SEED) | {"dataset": DATASET}
+    configuration = model_configuration(
+        "msgp", hu, hy, seed=SEED, options={"validation_fraction": 0.0}
+    ) | {"dataset": DATASET}
     return Case("step", 1, configuration, time_steps(train, 1))
 
 

@@ -303,8 +303,11 @@ def bench_sysid(
         str, typer.Option(help="Comma-separated names, or a group: real, synthetic, all.")
     ] = "real",
     models: Annotated[
-        str, typer.Option(help="Comma-separated: arx, gp-narx, msgp, prssm.")
-    ] = "arx,gp-narx,msgp",
+        str,
+        typer.Option(
+            help="Comma-separated: mean (the training-mean baseline), arx, gp-narx, msgp, prssm."
+        ),
+    ] = "mean,arx,gp-narx,msgp",
     seeds: Annotated[str, typer.Option(help="A count N (seeds 1..N) or a list '1,2,3'.")] = "5",
     json_path: Annotated[Path, typer.Option("--json", help="Output JSON file.")] = Path(
         "bench/sysid.json"
@@ -736,7 +739,7 @@ def demo(
     a DD-OPG policy, register everything in MLflow and write a report."""
     import subprocess
 
-    from sysid.models import MODEL_NAMES
+    from sysid.models import MODEL_FAMILIES
 
     _check_tracking()
     try:
@@ -751,9 +754,9 @@ def demo(
     from pipelines.report import write_report
 
     out_json = out / "demo.json"
-    console.print(f"training {', '.join(MODEL_NAMES)} on {', '.join(DEMO_DATASETS)} (seed 1)")
+    console.print(f"training {', '.join(MODEL_FAMILIES)} on {', '.join(DEMO_DATASETS)} (seed 1)")
     result = run_benchmark(
-        DEMO_DATASETS, list(MODEL_NAMES), [1], out_json, store, options=DEMO_OPTIONS
+        DEMO_DATASETS, list(MODEL_FAMILIES), [1], out_json, store, options=DEMO_OPTIONS
     )
     console.print(markdown_table(result["summary"]), soft_wrap=True, markup=False)
     # a fresh process proves the registered models load without this process' state
