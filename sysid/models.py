@@ -11,6 +11,7 @@ from torch import Tensor
 from sysid.arx import ARX
 from sysid.evaluate import Simulator
 from sysid.gp.sparse import Callback
+from sysid.mean_baseline import TrainingMean
 from sysid.msgp import MSGP
 from sysid.narx import GPNARX
 from sysid.prssm import PRSSM
@@ -36,17 +37,22 @@ class SysidModel(Simulator, Protocol):
     ) -> None: ...
 
 
-MODEL_CLASSES: dict[str, type[ARX | GPNARX | MSGP | PRSSM]] = {
+MODEL_CLASSES: dict[str, type[TrainingMean | ARX | GPNARX | MSGP | PRSSM]] = {
+    "mean": TrainingMean,
     "arx": ARX,
     "gp-narx": GPNARX,
     "msgp": MSGP,
     "prssm": PRSSM,
 }
 MODEL_NAMES = tuple(MODEL_CLASSES)
+BASELINES = ("mean",)
+"""Models that learn no dynamics: a floor for the others, not a model family to register."""
+MODEL_FAMILIES = tuple(n for n in MODEL_NAMES if n not in BASELINES)
 
 # The benchmark's choices where they differ from the class defaults. PR-SSM: Tables 5 and 6;
 # Dx and T_sub (the problem-specific two) follow from the data.
 BENCHMARK_DEFAULTS: dict[str, dict[str, Any]] = {
+    "mean": {},
     "arx": {},
     "gp-narx": {"num_inducing": 100, "num_steps": 300},
     "msgp": {"num_inducing": 100},

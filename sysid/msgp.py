@@ -24,18 +24,21 @@ References:
     Doerr et al. (2017), "Optimizing long-term predictions for model-based policy search";
     Doerr (2021), Sec. 7.1, eqs. 65-79, appendix B.1.1 (v).
 
-Longer training overfits on some datasets (drive: test RMSE 0.44 after 50 Adam steps, 0.53
-after 70) and keeps improving on others (dryer: 0.171 after 50, 0.145 after 80). Optionally
-(``validation_fraction > 0``) the step count is chosen per fit: a first run trains on the
-head of every recording and free-simulates the held-out tails every ``check_every`` steps;
-the final model is trained afresh on all the data for the step count whose tails had the
-lowest RMSE. On the benchmark (fraction 0.2, at most 150 steps) the tails predicted the test
-error poorly (drive 0.515, dryer 0.174 against 0.438 and 0.155 for a fixed 50 steps, seeds
-1-5), so it is off by default.
+Longer training overfits on some datasets and keeps improving on others, and on some
+recordings the trajectory likelihood leads away from a good GP-NARX. With
+``validation_fraction > 0`` (the default: 0.2, at most 150 steps) the training data
+choose, never the test data: the last whole recordings are held out when there are several
+(that share of them, at least one), else the final segment of the one recording; a
+selection run fits the GP-NARX on the rest and free-simulates the held-out data with it,
+with the initialization and every ``check_every`` Adam steps; the final model is trained
+afresh on all the data, and is the GP-NARX itself when that simulated the held-out data
+best (:attr:`MSGP.selected`), else MSGP for the best step count. So MSGP never ends worse
+on held-out training data than the GP-NARX it starts from.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import pyro
@@ -76,10 +79,11 @@ class MSGP(PyroModule):
         history_y: ``L_y``.
         num_inducing: ``P`` pseudo inputs (the benchmark uses 100).
         num_steps: Adam steps on the trajectory likelihood (without validation), or the most
-            the step-selection run may take (with validation).
+            the selection run may take (with validation, the default).
         lr: Adam learning rate.
-        validation_fraction: share of every recording (its tail) held out to choose the step
-            count; ``0`` trains for ``num_steps`` on everything.
+        validation_fraction: share of the recordings (or of the one recording's tail) held
+            out to choose between GP-NARX and MSGP's step counts (module docstring); ``0``
+            trains MSGP for ``num_steps`` on everything.
         check_every: steps between validation checks (and one after the last step).
         patience: checks without a new validation minimum before the selection run stops.
         init_steps: L-BFGS steps of the sparse GP-NARX that initializes the model.
@@ -104,9 +108,9 @@ class MSGP(PyroModule):
         history_y: int,
         *,
         num_inducing: int = 100,
-        num_steps: int = 50,
+        num_steps: int = 150,
         lr: float = 0.01,
-        validation_fraction: float = 0.0,
+        validation_fraction: float = 0.2,
         check_every: int = 10,
         patience: int = 3,
         init_steps: int = 300,
@@ -131,7 +135,11 @@ class MSGP(PyroModule):
         self.patience = patience
         self.kernel: SquaredExponential | None = None
         self.selected_steps: int | None = None
-        """Adam steps of the final training (chosen on held-out tails, or ``num_steps``)."""
+        """Adam steps of the final training (chosen on held-out data, or ``num_steps``)."""
+        self.selected = "msgp"
+        """``gp-narx`` when validation chose the initializing GP-NARX, which then is the model."""
+        self.narx: GPNARX | None = None
+        """The GP-NARX of the last :meth:`initialize`."""
 
     @property
     def lag(self) -> int:
@@ -147,7 +155,7 @@ class MSGP(PyroModule):
             seed=self.seed,
         )
         narx.fit(recordings)
-        self.fit_note = narx.fit_note
+        self.narx, self.fit_note = narx, narx.fit_note
         post = narx.posterior
         if post is None:
             raise RuntimeError("GP-NARX initialization produced no posterior")
@@ -180,7 +188,10 @@ class MSGP(PyroModule):
             setattr(self, name, PyroParam(tensors[name].clone(), constraints.positive))
 
     def state_tensors(self) -> dict[str, Tensor]:
-        """What a trained model is: pseudo data, noises and kernel hyperparameters."""
+        """What a trained model is: pseudo data, noises and kernel hyperparameters, or the
+        selected GP-NARX's tensors under ``narx.``."""
+        if self.selected == "gp-narx" and self.narx is not None:
+            return {f"narx.{k}": v for k, v in self.narx.state_tensors().items()}
         if self.kernel is None:
             raise RuntimeError("MSGP.state_tensors before fit")
         names = ("inducing", "targets", "process_noise", "obs_noise")
@@ -193,6 +204,12 @@ class MSGP(PyroModule):
         self, tensors: dict[str, Tensor], input_dim: int, output_dim: int
     ) -> None:
         """Restore :meth:`state_tensors` (the dimensions follow from the shapes)."""
+        if any(k.startswith("narx.") for k in tensors):
+            self.narx = GPNARX(self.history_u, self.history_y, num_inducing=self.num_inducing)
+            narx_tensors = {k.removeprefix("narx."): v for k, v in tensors.items()}
+            self.narx.load_state_tensors(narx_tensors, input_dim, output_dim)
+            self.selected = "gp-narx"
+            return
         self._set_state(**tensors)
 
     def _gram(self) -> Tensor:
@@ -299,29 +316,35 @@ class MSGP(PyroModule):
     ) -> list[float]:
         """Initialize from GP-NARX, then minimize the trajectory NLL (eq. 70) with Adam.
 
-        With a ``validation_fraction``, a step-selection run on the recordings' heads comes
-        first (module docstring), then the final run on all of the data.
+        With a ``validation_fraction``, a selection run on the fit part comes first (module
+        docstring), then the final run on all of the data (none when GP-NARX was chosen).
 
         Args:
             recordings: normalized inputs ``(T, Du)`` and outputs ``(T, Dy)`` per experiment.
             policies: per recording the policy that closed the loop, or ``None`` (open loop).
             callback: called as ``callback(step, metrics)`` with one step count over both runs:
+                at step 0 ``validation_rmse_gp_narx`` and ``validation_rmse_start`` (the
+                GP-NARX's and the initialization's held-out RMSE, normalized units), then
                 ``selection_loss`` and, every ``check_every`` steps, ``validation_rmse``
-                (normalized units) during selection; ``loss`` during the final run.
+                during selection; ``loss`` during the final run.
 
         Returns:
             The loss (negative log-likelihood plus penalty, per observed sample) of every Adam
             step taken: the selection run's, then the final run's.
 
         Raises:
-            ValueError: when validation is asked for but no recording is long enough to split.
+            ValueError: when validation is asked for but there is one recording, too short
+                to split.
         """
         losses: list[float] = []
-        self.selected_steps = self.num_steps
+        self.selected, self.selected_steps, note = "msgp", self.num_steps, None
         if self.validation_fraction > 0:
             heads, tails = self._split(recordings, policies)
-            self.selected_steps, losses = self._select_steps(heads, tails, callback)
+            self.selected, self.selected_steps, note, losses = self._select(heads, tails, callback)
         self.initialize(recordings)
+        self.fit_note = "; ".join(n for n in (self.fit_note, note) if n) or None
+        if self.selected == "gp-narx":
+            return losses
         offset = len(losses)
         final = self._train(recordings, policies, self.selected_steps, "loss", offset, callback)
         return losses + final
@@ -329,7 +352,14 @@ class MSGP(PyroModule):
     def _split(
         self, recordings: list[Recording], policies: Policies
     ) -> tuple[list[tuple[Recording, Policy | None]], list[tuple[Recording, Policy | None]]]:
-        """Heads to train on and held-out tails (with the ``L`` samples they start from)."""
+        """The fit part and the held-out part: the last whole recordings when there are
+        several, else the tail of the one recording (with the ``L`` samples it starts from)."""
+        pairs = [
+            (r, policies[i] if policies is not None else None) for i, r in enumerate(recordings)
+        ]
+        if len(pairs) > 1:
+            held = min(max(1, round(self.validation_fraction * len(pairs))), len(pairs) - 1)
+            return pairs[:-held], pairs[-held:]
         heads, tails = [], []
         for i, (u, y) in enumerate(recordings):
             policy = policies[i] if policies is not None else None
@@ -347,14 +377,22 @@ class MSGP(PyroModule):
             )
         return heads, tails
 
-    def _select_steps(
+    def _select(
         self,
         heads: list[tuple[Recording, Policy | None]],
         tails: list[tuple[Recording, Policy | None]],
         callback: Callback | None,
-    ) -> tuple[int, list[float]]:
-        """Train on the heads; the step count whose tails free-simulate best, and the losses."""
-        best, best_steps, since_best = float("inf"), self.num_steps, 0
+    ) -> tuple[str, int, str, list[float]]:
+        """Fit on the heads; the model (``gp-narx`` or ``msgp``) and MSGP step count whose
+        free simulation of the tails is best, a note saying so, and the selection losses."""
+        self.initialize([r for r, _ in heads])
+        start = self._tail_rmse(tails)
+        # the GP-NARX simulates open loop only; with closed-loop tails it is no candidate
+        narx = self._narx_rmse(tails) if all(p is None for _, p in tails) else float("inf")
+        if callback is not None:
+            first = {"validation_rmse_gp_narx": narx} if math.isfinite(narx) else {}
+            callback(0, first | {"validation_rmse_start": start})
+        best, best_steps, since_best = start, 0, 0
 
         def check(step: int) -> bool:
             nonlocal best, best_steps, since_best
@@ -367,7 +405,6 @@ class MSGP(PyroModule):
                 since_best += 1
             return since_best >= self.patience
 
-        self.initialize([r for r, _ in heads])
         losses = self._train(
             [r for r, _ in heads],
             [p for _, p in heads],
@@ -377,14 +414,29 @@ class MSGP(PyroModule):
             callback,
             check,
         )
-        return best_steps, losses
+        scores = f"held-out RMSE: GP-NARX {narx:.4g}, MSGP {best:.4g} after {best_steps} steps"
+        if narx <= best:
+            return "gp-narx", 0, f"validation chose gp-narx ({scores})", losses
+        return "msgp", best_steps, f"validation chose msgp ({scores})", losses
 
     def _tail_rmse(self, tails: list[tuple[Recording, Policy | None]]) -> float:
-        """Free-simulation RMSE over the held-out samples (normalized units)."""
+        """MSGP's free-simulation RMSE over the held-out samples (normalized units)."""
         lag = self.lag
-        return pooled_rmse(
-            [(self.simulate(u, y[:lag], policy=p).mean[lag:], y[lag:]) for (u, y), p in tails]
-        )
+        with torch.no_grad():
+            posterior = self.posterior()
+            return pooled_rmse(
+                [(self._simulate(posterior, u, y[:lag], p).mean[lag:], y[lag:])
+                 for (u, y), p in tails]
+            )  # fmt: skip
+
+    def _narx_rmse(self, tails: list[tuple[Recording, Policy | None]]) -> float:
+        """The initializing GP-NARX's free-simulation RMSE over the held-out samples."""
+        if self.narx is None:
+            raise RuntimeError("MSGP._narx_rmse before initialize")
+        lag = self.lag
+        with torch.no_grad():
+            return pooled_rmse([(self.narx.simulate(u, y[:lag]).mean[lag:], y[lag:])
+                                for (u, y), _ in tails])  # fmt: skip
 
     def _train(
         self,
@@ -420,7 +472,12 @@ class MSGP(PyroModule):
     def simulate(self, u: Tensor, y_init: Tensor, *, policy: Policy | None = None) -> Predictive:
         """Free simulation from ``L`` observed outputs ``(L, Dy)`` over inputs ``(T, Du)``.
 
-        Closed loop with ``policy``, only the first ``L`` inputs are used.
+        Closed loop with ``policy``, only the first ``L`` inputs are used (not when validation
+        selected the GP-NARX, which simulates open loop only).
         """
+        if self.selected == "gp-narx" and self.narx is not None:
+            if policy is not None:
+                raise ValueError("the selected GP-NARX simulates open loop only")
+            return self.narx.simulate(u, y_init)
         with torch.no_grad():
             return self._simulate(self.posterior(), u, y_init, policy)

@@ -10,13 +10,13 @@ import pytest
 import torch
 
 from sysid.msgp import MSGP
+from sysid.narx import GPNARX
 from tests.sysid.test_narx import linear_system
 
 
 def small_model(seed: int = 0, steps: int = 5, **options: Any) -> MSGP:
-    return MSGP(
-        1, 1, num_inducing=15, num_steps=steps, lr=0.01, init_steps=20, seed=seed, **options
-    )
+    options = {"lr": 0.01, "validation_fraction": 0.0} | options
+    return MSGP(1, 1, num_inducing=15, num_steps=steps, init_steps=20, seed=seed, **options)
 
 
 def test_program_observes_every_trajectory_under_its_marginals() -> None:
@@ -122,29 +122,59 @@ def test_closed_loop_trajectories_enter_the_likelihood_through_the_policy() -> N
     torch.testing.assert_close(closed.var, opened.var, rtol=1e-9, atol=1e-11)
 
 
-def test_validation_picks_the_step_count_with_the_best_held_out_tails() -> None:
-    data = [linear_system(60, 7, noise=0.1), linear_system(40, 8, noise=0.1)]
+@pytest.mark.parametrize(
+    ("data_seeds", "lr"),
+    [((7, 8), 0.01), ((7,), 0.01), ((3, 4, 5), 0.2)],
+    ids=["two-recordings", "one-recording", "three-recordings-fast"],
+)
+def test_validation_keeps_the_best_of_gp_narx_and_msgp_on_held_out_training_data(
+    data_seeds: tuple[int, ...], lr: float
+) -> None:
+    data = [linear_system(60 - 10 * k, s, noise=0.1) for k, s in enumerate(data_seeds)]
     curve: list[tuple[int, dict[str, float]]] = []
+    options = {"validation_fraction": 0.25, "check_every": 3, "patience": 2, "lr": lr}
     pyro.set_rng_seed(7)
-    model = small_model(seed=7, steps=24, validation_fraction=0.25, check_every=3, patience=2)
+    model = small_model(seed=7, steps=24, **options)
     losses = model.fit(data, callback=lambda step, metrics: curve.append((step, metrics)))
+    first = next(m for _, m in curve if "validation_rmse_start" in m)
     checks = [(step, m["validation_rmse"]) for step, m in curve if "validation_rmse" in m]
     selection = [m["selection_loss"] for _, m in curve if "selection_loss" in m]
     final = [m["loss"] for _, m in curve if "loss" in m]
     assert [step for step, _ in checks] == [2 + 3 * k for k in range(len(checks))]
-    best = min(range(len(checks)), key=lambda k: checks[k][1])
-    assert model.selected_steps == checks[best][0] + 1
-    # the selection run stops `patience` checks after its best, or at num_steps
-    assert len(checks) == min(best + 1 + 2, 8)
-    assert len(final) == model.selected_steps and losses == selection + final
-    # the final model is a fresh training on all of the data for the chosen count
-    pyro.set_rng_seed(7)
-    again = small_model(seed=7, steps=model.selected_steps)
-    assert again.fit(data) == final
+    # candidates in order: the initialization (0 steps), then each check; the first minimum
+    candidates = [(first["validation_rmse_start"], 0)] + [(r, s + 1) for s, r in checks]
+    best = min(range(len(candidates)), key=lambda k: candidates[k][0])
+    assert len(checks) == min(best + 2, 8)  # stops `patience` checks after its best
+    narx_wins = first["validation_rmse_gp_narx"] <= candidates[best][0]
+    assert model.selected == ("gp-narx" if narx_wins else "msgp")
+    assert model.fit_note is not None and f"validation chose {model.selected} (" in model.fit_note
     u, y = data[0]
-    torch.testing.assert_close(
-        model.simulate(u, y[:1]).mean, again.simulate(u, y[:1]).mean, rtol=0, atol=0
-    )
+    if narx_wins:  # the model is the GP-NARX trained afresh on all of the data
+        assert losses == selection and not final
+        narx = GPNARX(1, 1, num_inducing=15, num_steps=20, seed=7)
+        narx.fit(data)
+        expected = narx.simulate(u, y[:1]).mean
+    else:  # MSGP trained afresh on all of the data for the chosen count
+        assert model.selected_steps == candidates[best][1]
+        assert len(final) == model.selected_steps and losses == selection + final
+        pyro.set_rng_seed(7)
+        again = small_model(seed=7, steps=model.selected_steps, lr=lr)
+        assert again.fit(data) == final
+        expected = again.simulate(u, y[:1]).mean
+    torch.testing.assert_close(model.simulate(u, y[:1]).mean, expected, rtol=0, atol=0)
+    reloaded = small_model(seed=7)  # what persistence does: the state tensors say which model
+    reloaded.load_state_tensors(model.state_tensors(), 1, 1)
+    assert reloaded.selected == model.selected
+    torch.testing.assert_close(reloaded.simulate(u, y[:1]).mean, expected, rtol=0, atol=0)
+
+
+def test_whole_recordings_are_held_out_when_there_are_several() -> None:
+    data = [linear_system(n, s) for n, s in ((40, 1), (30, 2), (20, 3), (50, 4))]
+    heads, tails = small_model(validation_fraction=0.3)._split(data, None)
+    assert [r for r, _ in heads] == data[:3] and [r for r, _ in tails] == data[3:]
+    heads, tails = small_model(validation_fraction=0.2)._split(data[:1], None)
+    (_, y), _ = tails[0]
+    assert y.shape[0] == 8 + 1 and torch.equal(y, data[0][1][31:])  # the tail, after L = 1
 
 
 def test_validation_needs_a_recording_long_enough_to_split() -> None:

@@ -14,6 +14,7 @@ from sysid.persistence import ModelSpec, TrainedModel, load_model, save_model
 from tests.conftest import CATALOG, RAW
 
 SMALL_BUDGET = {
+    "mean": {},
     "arx": {},
     "gp-narx": {"num_inducing": 20, "num_steps": 5},
     "msgp": {"num_inducing": 20, "num_steps": 3, "init_steps": 5},

@@ -124,6 +124,6 @@ def test_msgp_and_gp_narx_simulate_through_it(monkeypatch: pytest.MonkeyPatch) -
                                  output_noise=torch.zeros(1, dtype=torch.float64))  # fmt: skip
     torch.testing.assert_close(fused.mean, torch_path.mean, rtol=1e-10, atol=1e-12)
     torch.testing.assert_close(fused.var, torch_path.var, rtol=1e-9, atol=1e-12)
-    msgp = MSGP(1, 1, num_inducing=10, num_steps=2, init_steps=10)
+    msgp = MSGP(1, 1, num_inducing=10, num_steps=2, init_steps=10, validation_fraction=0.0)
     msgp.fit([(u, y)])
     assert calls.count("narx") == 1 and calls.count("msgp") == 2  # one per Adam step
