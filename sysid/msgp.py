@@ -361,8 +361,7 @@ class MSGP(PyroModule):
             held = min(max(1, round(self.validation_fraction * len(pairs))), len(pairs) - 1)
             return pairs[:-held], pairs[-held:]
         heads, tails = [], []
-        for i, (u, y) in enumerate(recordings):
-            policy = policies[i] if policies is not None else None
+        for (u, y), policy in pairs:
             steps = y.shape[0]
             cut = steps - round(self.validation_fraction * steps)
             if cut <= self.lag or cut >= steps:  # too short to split: train on all of it
@@ -386,9 +385,16 @@ class MSGP(PyroModule):
         """Fit on the heads; the model (``gp-narx`` or ``msgp``) and MSGP step count whose
         free simulation of the tails is best, a note saying so, and the selection losses."""
         self.initialize([r for r, _ in heads])
-        start = self._tail_rmse(tails)
+        initial = self.narx
+
+        def msgp(u: Tensor, y_init: Tensor, policy: Policy | None) -> Predictive:
+            return self.simulate(u, y_init, policy=policy)
+
+        start = self._held_out_rmse(tails, msgp)
         # the GP-NARX simulates open loop only; with closed-loop tails it is no candidate
-        narx = self._narx_rmse(tails) if all(p is None for _, p in tails) else float("inf")
+        narx = float("inf")
+        if initial is not None and all(p is None for _, p in tails):
+            narx = self._held_out_rmse(tails, lambda u, y_init, _: initial.simulate(u, y_init))
         if callback is not None:
             first = {"validation_rmse_gp_narx": narx} if math.isfinite(narx) else {}
             callback(0, first | {"validation_rmse_start": start})
@@ -396,7 +402,7 @@ class MSGP(PyroModule):
 
         def check(step: int) -> bool:
             nonlocal best, best_steps, since_best
-            rmse = self._tail_rmse(tails)
+            rmse = self._held_out_rmse(tails, msgp)
             if callback is not None:
                 callback(step, {"validation_rmse": rmse})
             if rmse < best:
@@ -419,24 +425,15 @@ class MSGP(PyroModule):
             return "gp-narx", 0, f"validation chose gp-narx ({scores})", losses
         return "msgp", best_steps, f"validation chose msgp ({scores})", losses
 
-    def _tail_rmse(self, tails: list[tuple[Recording, Policy | None]]) -> float:
-        """MSGP's free-simulation RMSE over the held-out samples (normalized units)."""
+    def _held_out_rmse(
+        self,
+        tails: list[tuple[Recording, Policy | None]],
+        simulate: Callable[[Tensor, Tensor, Policy | None], Predictive],
+    ) -> float:
+        """Free-simulation RMSE of ``simulate(u, y_init, policy)`` over the held-out samples
+        (normalized units)."""
         lag = self.lag
-        with torch.no_grad():
-            posterior = self.posterior()
-            return pooled_rmse(
-                [(self._simulate(posterior, u, y[:lag], p).mean[lag:], y[lag:])
-                 for (u, y), p in tails]
-            )  # fmt: skip
-
-    def _narx_rmse(self, tails: list[tuple[Recording, Policy | None]]) -> float:
-        """The initializing GP-NARX's free-simulation RMSE over the held-out samples."""
-        if self.narx is None:
-            raise RuntimeError("MSGP._narx_rmse before initialize")
-        lag = self.lag
-        with torch.no_grad():
-            return pooled_rmse([(self.narx.simulate(u, y[:lag]).mean[lag:], y[lag:])
-                                for (u, y), _ in tails])  # fmt: skip
+        return pooled_rmse([(simulate(u, y[:lag], p).mean[lag:], y[lag:]) for (u, y), p in tails])
 
     def _train(
         self,
