@@ -147,8 +147,9 @@ def train_job(env_name: str, algorithm: str, seed: int, steps: int) -> dict[str,
 
 def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per (env, algo): final return mean and std over seeds; for cartpole the median of
-    ``steps_to_95`` (a seed that never reached 95 counts as the step budget) and how many
-    seeds reached it."""
+    ``steps_to_95`` (a seed that never reached 95 counts as the step budget), how many seeds
+    reached it, and the median over the seeds whose first episode returned less than 95
+    (a random initial policy can start balanced: those seeds measure no learning)."""
     out = []
     for key in dict.fromkeys((r["env"], r["algo"]) for r in rows):
         group = [r for r in rows if (r["env"], r["algo"]) == key]
@@ -165,6 +166,15 @@ def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             censored = [r["steps_to_95"] or r["env_steps"] for r in group]
             entry["reached_95"] = len(reached)
             entry["steps_to_95_median"] = float(statistics.median(censored))
+            below = [
+                r["steps_to_95"] or r["env_steps"]
+                for r in group
+                if r["first_return"] < SUCCESS_RETURN[key[0]]
+            ]
+            entry["seeds_started_below_95"] = len(below)
+            entry["steps_to_95_median_started_below"] = (
+                float(statistics.median(below)) if below else None
+            )
             entry["steps_to_95_mean"] = float(np.mean(reached)) if reached else None
             entry["steps_to_95_std"] = float(np.std(reached)) if reached else None
         out.append(entry)
@@ -219,15 +229,18 @@ def log_curve(run_id: str, curve: dict[str, list[Any]]) -> None:
 
 def markdown_table(summary: list[dict[str, Any]]) -> str:
     lines = [
-        "| env | algo | seeds | final return | steps to 95 (median) | reached 95 |",
-        "|---|---|---|---|---|---|",
+        "| env | algo | seeds | final return | steps to 95 (median) | reached 95 "
+        "| median over the seeds that started below 95 |",
+        "|---|---|---|---|---|---|---|",
     ]
     for s in summary:
         median = s.get("steps_to_95_median")
+        below = s.get("steps_to_95_median_started_below")
+        below_text = "" if below is None else f"{below:.0f} ({s['seeds_started_below_95']} seeds)"
         lines.append(
             f"| {s['env']} | {s['algo']} | {s['seeds']} | {s['final_return_mean']:.1f} "
             f"({s['final_return_std']:.1f}) | {'' if median is None else f'{median:.0f}'} | "
-            f"{s.get('reached_95', '')} |"
+            f"{s.get('reached_95', '')} | {below_text} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -563,6 +563,11 @@ def bench_ddopg_command(
             if "steps_to_95_median" in entry
             else ""
         )
+        if entry.get("steps_to_95_median_started_below") is not None:
+            extra += (
+                f"; over the {entry['seeds_started_below_95']} seeds that started below 95: "
+                f"median {entry['steps_to_95_median_started_below']:.0f}"
+            )
         console.print(
             f"{entry['env']} {escape(entry['algo'])}: final return "
             f"{entry['final_return_mean']:.1f} +/- {entry['final_return_std']:.1f}{extra}",

@@ -58,13 +58,17 @@ def test_the_summary_counts_every_seed() -> None:
     """Median steps to 95 over all seeds, a seed that never reached it at its budget."""
     rows = [
         {"env": "cartpole", "algo": "ddopg", "steps_to_95": s, "env_steps": 3000,
-         "final_return": f}
-        for s, f in ((1000, 99.0), (None, 40.0), (2000, 97.0), (None, 60.0))
+         "final_return": f, "first_return": first}
+        for s, f, first in ((1000, 99.0, 100.0), (None, 40.0, 9.0), (2000, 97.0, 12.0),
+                            (None, 60.0, 94.9))
     ]  # fmt: skip
     (entry,) = summarize(rows)
     assert entry["seeds"] == 4 and entry["reached_95"] == 2
     assert entry["steps_to_95_median"] == 2500.0  # median of 1000, 2000, 3000, 3000
     assert entry["steps_to_95_mean"] == 1500.0 and entry["final_return_mean"] == 74.0
+    # the seed whose random initial policy returned 100 at once measures no learning
+    assert entry["seeds_started_below_95"] == 3
+    assert entry["steps_to_95_median_started_below"] == 3000.0  # of 3000, 2000, 3000
 
 
 def test_variants_parse_and_bad_names_are_refused() -> None:
