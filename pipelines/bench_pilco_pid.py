@@ -35,6 +35,10 @@ from policies.trials import largest_push, tracking_trial
 from sysid.data import write_dataset
 
 METHODS = ("pilco-pid", "bayes-opt")
+BO_BOUND = 1.0
+"""Bayesian optimization's box, +/- this many natural gain units (:func:`gain_scale`): it
+contains every PILCO-PID solution of the cartpole-lag benchmark (the largest, seed 3's
+``Kd_x``, at 0.51), where the former +/- 2 left 2^5 = 32 times the volume to search."""
 
 
 @dataclass(frozen=True)
@@ -60,6 +64,10 @@ class PidRow:
     tracking_cart_rms: float | None = None
     """RMS cart error (m) of the final controller following a 0.1 m, 10 s sine over the
     second half of 20 s (:func:`policies.trials.tracking_trial`); ``None`` if it fell."""
+    budget_rollouts: int | None = None
+    """Bayesian optimization: the rollouts it was given (PILCO-PID's on the same seed)."""
+    budget_seconds: float | None = None
+    """Bayesian optimization: the plant seconds it was given (PILCO-PID's on the same seed)."""
 
 
 def _pilco_row(result: PilcoPidResult, config: PilcoPidConfig, seed: int, seconds: float) -> PidRow:
@@ -80,16 +88,24 @@ def _pilco_row(result: PilcoPidResult, config: PilcoPidConfig, seed: int, second
 
 
 @task(task_run_name="{method}-{plant}-seed{seed}", cache_policy=NO_CACHE)
-def tune_job(plant: str, method: str, seed: int, store: str, max_iterations: int) -> dict[str, Any]:
+def tune_job(
+    plant: str, method: str, seed: int, store: str, max_iterations: int,
+    budget: tuple[int, float] | None = None,
+) -> dict[str, Any]:  # fmt: skip
     """One (method, seed): the row, the per-iteration curve and what the figures need.
+    ``budget``, the rollouts and plant seconds PILCO-PID used on the same seed, is Bayesian
+    optimization's (default: PILCO-PID's largest rollout budget).
 
     Runs on one torch thread (:func:`pipelines.runners.one_torch_thread`), so the numbers do
     not depend on the runner."""
     with one_torch_thread():
-        return _tune(plant, method, seed, store, max_iterations)
+        return _tune(plant, method, seed, store, max_iterations, budget)
 
 
-def _tune(plant: str, method: str, seed: int, store: str, max_iterations: int) -> dict[str, Any]:
+def _tune(
+    plant: str, method: str, seed: int, store: str, max_iterations: int,
+    budget: tuple[int, float] | None = None,
+) -> dict[str, Any]:  # fmt: skip
     import time
 
     config = default_config(plant, seed)
@@ -112,8 +128,10 @@ def _tune(plant: str, method: str, seed: int, store: str, max_iterations: int) -
             for k, it in enumerate(result.iterations)
         ]  # fmt: skip
     elif method == "bayes-opt":
-        budget = config.random_rollouts + max_iterations
-        bo = tune_by_bayesian_optimization(make_plant(plant, seed), config, budget=budget)
+        given, seconds = budget or (config.random_rollouts + max_iterations, 0.0)
+        bo = tune_by_bayesian_optimization(
+            make_plant(plant, seed), config, budget=given, seconds=seconds, bound=BO_BOUND
+        )
         last = bo.evaluations[-1]
         n = bo.rollouts_to_success
         row = PidRow(
@@ -127,6 +145,8 @@ def _tune(plant: str, method: str, seed: int, store: str, max_iterations: int) -
             last.cost,
             dict(zip(config.structure.names, last.theta, strict=True)),
             time.perf_counter() - start,
+            budget_rollouts=given,
+            budget_seconds=seconds,
         )
         rollouts = [e.rollout for e in bo.evaluations]
         curve = [
@@ -353,11 +373,18 @@ def bench_pilco_pid(
         experiment_id=experiment, run_name=f"bench-pilco-pid-{out.stem}",
     ) as bench:  # fmt: skip
         mlflow.log_params({"plant": plant, "seeds": json.dumps(seeds), "git_commit": git_commit()})
-        futures = {
-            key: tune_job.submit(plant, key[0], key[1], store, max_iterations)
-            for key in grid
-            if key not in bench.done
-        }
+        # Bayesian optimization gets PILCO-PID's budget on the same seed: every PILCO-PID
+        # job is submitted first, each Bayesian optimization once its seed's has finished
+        futures: dict[tuple[str, int], Any] = {}
+        for key in sorted(grid, key=lambda k: k[0] != "pilco-pid"):
+            if key in bench.done:
+                continue
+            same_seed = ("pilco-pid", key[1])
+            budget = None
+            if key[0] == "bayes-opt" and same_seed in grid:
+                row = (bench.done.get(same_seed) or futures[same_seed].result())["row"]
+                budget = (row["rollouts"], row["interaction_seconds"])
+            futures[key] = tune_job.submit(plant, key[0], key[1], store, max_iterations, budget)
         for key in grid:
             if key in bench.done:
                 records.append(bench.done[key])

@@ -50,11 +50,19 @@ class BayesOptResult:
 
 
 def tune_by_bayesian_optimization(
-    plant: Plant, config: PilcoPidConfig, *, budget: int, bound: float = 2.0
+    plant: Plant,
+    config: PilcoPidConfig,
+    *,
+    budget: int,
+    seconds: float = 0.0,
+    max_rollouts: int = 100,
+    bound: float = 2.0,
 ) -> BayesOptResult:
     """Minimize the experienced cost over gains in ``[-bound, bound]`` natural units
     (:func:`~policies.pilco_pid.gain_scale`), ``config.random_rollouts`` Sobol points first,
-    stopping at the first success or after ``budget`` rollouts."""
+    stopping at the first success, or once it has run ``budget`` rollouts and ``seconds``
+    of plant time (both: a falling controller spends a second where a balancing one spends
+    twenty), and after ``max_rollouts`` at most."""
     from botorch.acquisition.analytic import LogExpectedImprovement
     from botorch.fit import fit_gpytorch_mll
     from botorch.models import SingleTaskGP
@@ -75,7 +83,13 @@ def tune_by_bayesian_optimization(
     initial = sobol.draw(config.random_rollouts).to(F64)
     candidates = [bounds[0] + (bounds[1] - bounds[0]) * row for row in initial]
     xs: list[torch.Tensor] = []
-    while len(result.evaluations) < budget:
+
+    def spent() -> bool:
+        count = len(result.evaluations)
+        used = count >= budget and result.interaction_seconds >= seconds
+        return used or count >= max_rollouts
+
+    while not spent():
         if candidates:
             x = candidates.pop(0)
         else:

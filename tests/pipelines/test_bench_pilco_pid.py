@@ -34,6 +34,9 @@ def test_benchmark_rows_figures_store_and_runs(tmp_path: Path, own_tracking_stor
     assert pilco["success"] and pilco["rollouts_to_success"] == 4 + pilco["iterations"]
     assert set(pilco["final_gains"]) == {"Kp", "Kd"} and pilco["interaction_seconds"] > 0
     assert rows["bayes-opt"]["rollouts_to_success"] is not None
+    # Bayesian optimization's budget is what PILCO-PID used on the same seed
+    assert rows["bayes-opt"]["budget_rollouts"] == pilco["rollouts"]
+    assert rows["bayes-opt"]["budget_seconds"] == pilco["interaction_seconds"]
     figures = tmp_path / "pid-figures"
     assert (figures / "cost.html").stat().st_size > 1000
     assert (figures / "prediction.html").stat().st_size > 1000

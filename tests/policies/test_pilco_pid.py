@@ -71,6 +71,22 @@ def test_bayesian_optimization_baseline_counts_its_rollouts() -> None:
 
 
 @pytest.mark.mujoco
+def test_bayesian_optimization_runs_until_both_budgets_are_spent() -> None:
+    from policies.bo_pid import tune_by_bayesian_optimization
+    from policies.pilco_pid import default_config
+
+    config = default_config("cartpole-lag", 2)
+    plant = make_plant("cartpole-lag", 2)
+    result = tune_by_bayesian_optimization(plant, config, budget=2, seconds=5.0, max_rollouts=9)
+    count, seconds = len(result.evaluations), result.interaction_seconds
+    before = seconds - result.evaluations[-1].rollout.seconds
+    # a few gains from the box do not balance the cart-pole: the budgets alone stop it
+    assert result.rollouts_to_success is None and count < 9
+    assert count >= 2 and seconds >= 5.0
+    assert count == 2 or before < 5.0  # the first moment both were spent
+
+
+@pytest.mark.mujoco
 def test_the_held_plant_returns_the_mean_of_its_interval() -> None:
     from policies.plants.cartpole_lag import CartpoleLag
 
