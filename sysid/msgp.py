@@ -145,8 +145,14 @@ class MSGP(PyroModule):
     def lag(self) -> int:
         return max(self.history_u, self.history_y)
 
-    def initialize(self, recordings: list[Recording]) -> None:
-        """Start from a sparse GP-NARX trained on the observations (appendix B.1.1 (v))."""
+    def initialize(
+        self, recordings: list[Recording], *, callback: Callback | None = None
+    ) -> list[float]:
+        """Start from a sparse GP-NARX trained on the observations (appendix B.1.1 (v)).
+
+        Returns:
+            The GP-NARX training's losses (reported to ``callback`` as they come).
+        """
         narx = GPNARX(
             self.history_u,
             self.history_y,
@@ -154,7 +160,7 @@ class MSGP(PyroModule):
             num_steps=self.init_steps,
             seed=self.seed,
         )
-        narx.fit(recordings)
+        losses = narx.fit(recordings, callback=callback)
         self.narx, self.fit_note = narx, narx.fit_note
         post = narx.posterior
         if post is None:
@@ -173,6 +179,7 @@ class MSGP(PyroModule):
             lengthscale=post.lengthscale,
             variance=post.variance,
         )
+        return losses
 
     def _set_state(self, **tensors: Tensor) -> None:
         """The parameters, shapes as the class attributes, kernel ``(E, D)`` and ``(E,)``."""
@@ -326,11 +333,13 @@ class MSGP(PyroModule):
                 at step 0 ``validation_rmse_gp_narx`` and ``validation_rmse_start`` (the
                 GP-NARX's and the initialization's held-out RMSE, normalized units), then
                 ``selection_loss`` and, every ``check_every`` steps, ``validation_rmse``
-                during selection; ``loss`` during the final run.
+                during selection; ``loss`` during the final run (the GP-NARX's evidence
+                loss and ``jitter`` when it was chosen).
 
         Returns:
             The loss (negative log-likelihood plus penalty, per observed sample) of every Adam
-            step taken: the selection run's, then the final run's.
+            step taken: the selection run's, then the final run's (the GP-NARX's training
+            losses when it was chosen).
 
         Raises:
             ValueError: when validation is asked for but there is one recording, too short
@@ -341,11 +350,13 @@ class MSGP(PyroModule):
         if self.validation_fraction > 0:
             heads, tails = self._split(recordings, policies)
             self.selected, self.selected_steps, note, losses = self._select(heads, tails, callback)
-        self.initialize(recordings)
+        offset, chose_narx = len(losses), self.selected == "gp-narx"
+        # the chosen GP-NARX is the final model: its training reports as the final run
+        report = (lambda k, m: callback(offset + k, m)) if chose_narx and callback else None
+        narx_losses = self.initialize(recordings, callback=report)
         self.fit_note = "; ".join(n for n in (self.fit_note, note) if n) or None
-        if self.selected == "gp-narx":
-            return losses
-        offset = len(losses)
+        if chose_narx:
+            return losses + narx_losses
         final = self._train(recordings, policies, self.selected_steps, "loss", offset, callback)
         return losses + final
 

@@ -150,9 +150,9 @@ def test_validation_keeps_the_best_of_gp_narx_and_msgp_on_held_out_training_data
     assert model.fit_note is not None and f"validation chose {model.selected} (" in model.fit_note
     u, y = data[0]
     if narx_wins:  # the model is the GP-NARX trained afresh on all of the data
-        assert losses == selection and not final
         narx = GPNARX(1, 1, num_inducing=15, num_steps=20, seed=7)
-        narx.fit(data)
+        narx_losses = narx.fit(data)
+        assert losses == selection + narx_losses and final == narx_losses
         expected = narx.simulate(u, y[:1]).mean
     else:  # MSGP trained afresh on all of the data for the chosen count
         assert model.selected_steps == candidates[best][1]
