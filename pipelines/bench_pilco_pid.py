@@ -367,33 +367,39 @@ def bench_pilco_pid(
     experiment = use_tracking_store()
     mark_stale_runs()
     grid = [(method, seed) for method in methods for seed in seeds]
-    records: list[dict[str, Any]] = []
     with resumable_run(
         out, config | {"max_iterations": max_iterations}, ("method", "seed"), resume=resume,
         experiment_id=experiment, run_name=f"bench-pilco-pid-{out.stem}",
     ) as bench:  # fmt: skip
         mlflow.log_params({"plant": plant, "seeds": json.dumps(seeds), "git_commit": git_commit()})
-        # Bayesian optimization gets PILCO-PID's budget on the same seed: every PILCO-PID
-        # job is submitted first, each Bayesian optimization once its seed's has finished
-        futures: dict[tuple[str, int], Any] = {}
-        for key in sorted(grid, key=lambda k: k[0] != "pilco-pid"):
+        # Bayesian optimization gets PILCO-PID's budget on the same seed: it is submitted
+        # once that seed's PILCO-PID job is recorded (every PILCO-PID job is submitted first)
+        order = sorted(grid, key=lambda k: k[0] != "pilco-pid")
+        futures = {
+            key: tune_job.submit(plant, *key, store, max_iterations)
+            for key in order
+            if key not in bench.done
+            and not (key[0] == "bayes-opt" and ("pilco-pid", key[1]) in grid)
+        }
+
+        def submit_paired(seed: int, pilco: dict[str, Any]) -> None:
+            key = ("bayes-opt", seed)
+            if key in grid and key not in bench.done:
+                budget = (pilco["row"]["rollouts"], pilco["row"]["interaction_seconds"])
+                futures[key] = tune_job.submit(plant, *key, store, max_iterations, budget)
+
+        done: dict[tuple[str, int], dict[str, Any]] = {}
+        for key in order:
             if key in bench.done:
-                continue
-            same_seed = ("pilco-pid", key[1])
-            budget = None
-            if key[0] == "bayes-opt" and same_seed in grid:
-                row = (bench.done.get(same_seed) or futures[same_seed].result())["row"]
-                budget = (row["rollouts"], row["interaction_seconds"])
-            futures[key] = tune_job.submit(plant, key[0], key[1], store, max_iterations, budget)
-        for key in grid:
-            if key in bench.done:
-                records.append(bench.done[key])
-                continue
-            job = futures[key].result()
-            run_id = _record_job(plant, experiment, bench.parent.info.run_id, job, store)
-            record = {k: v for k, v in job.items() if k != "hand_over"} | {"run_id": run_id}
-            bench.append(record)
-            records.append(record)
+                done[key] = bench.done[key]
+            else:
+                job = futures[key].result()
+                run_id = _record_job(plant, experiment, bench.parent.info.run_id, job, store)
+                done[key] = {k: v for k, v in job.items() if k != "hand_over"} | {"run_id": run_id}
+                bench.append(done[key])
+            if key[0] == "pilco-pid":
+                submit_paired(key[1], done[key])
+        records = [done[key] for key in grid]
         rows = [r["row"] | {"run_id": r["run_id"]} for r in records]
         result = {
             "rows": rows,
