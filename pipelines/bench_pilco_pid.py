@@ -256,21 +256,21 @@ def band_figure(job: dict[str, Any], outputs: list[str]) -> go.Figure:
     for row, p in enumerate(picks, start=1):
         band = bands[p]
         mean, std, y = np.array(band["mean"]), np.array(band["std"]), np.array(band["y"])
+        with np.errstate(invalid="ignore"):  # a lost prediction is inf: a gap, not a warning
+            upper, lower = mean + 2 * std, mean - 2 * std
         t_pred = band["dt"] * np.arange(len(mean))
         t_roll = band["dt"] * np.arange(len(y))
         for col in range(len(outputs)):
             show = row == 1 and col == 0
             figure.add_trace(
-                go.Scatter(
-                    x=t_pred, y=mean[:, col] + 2 * std[:, col], line={"width": 0}, showlegend=False
-                ),
+                go.Scatter(x=t_pred, y=upper[:, col], line={"width": 0}, showlegend=False),
                 row=row,
                 col=col + 1,
             )
             figure.add_trace(
                 go.Scatter(
                     x=t_pred,
-                    y=mean[:, col] - 2 * std[:, col],
+                    y=lower[:, col],
                     fill="tonexty",
                     line={"width": 0},
                     name="predicted +/- 2 std",

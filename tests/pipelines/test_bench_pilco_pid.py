@@ -6,6 +6,7 @@ import json
 import re
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from pipelines.bench_pilco_pid import bench_pilco_pid
@@ -119,8 +120,6 @@ def test_registered_models_hand_over_to_tune_pid_in_a_fresh_process(
 
 
 def test_a_model_for_other_channels_or_another_period_is_refused() -> None:
-    import pytest
-
     from pipelines.tune_pid import check_fits
     from policies.plants import make_plant
 
@@ -205,3 +204,17 @@ def test_a_model_from_white_noise_rollouts_is_registered_and_tuned_from(
     assert "pushes up to 0.3 rad/s" in page and "cart RMS error 12.3 mm" in page
     assert "final return (mean of the last 5) 99.5 after 5012 environment steps" in page
     assert 'src="figures/cost.html"' in page
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+def test_a_lost_prediction_is_a_gap_in_the_band_figure_not_a_warning() -> None:
+    import math
+
+    from pipelines.bench_pilco_pid import band_figure
+
+    inf = math.inf
+    band = {"iteration": 1, "mean": [[0.0, 0.0], [inf, inf]], "std": [[0.1, 0.2], [inf, inf]],
+            "y": [[0.0, 0.0], [0.1, 0.1]], "dt": 0.04}  # fmt: skip
+    figure = band_figure({"row": {"seed": 1}, "bands": [band]}, ["x", "theta"])
+    upper = figure.data[0].y
+    assert upper[0] == pytest.approx(0.2) and math.isinf(upper[1])
