@@ -23,7 +23,7 @@ from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 from prefect.task_runners import ThreadPoolTaskRunner
 
-from pipelines.figures import write_html
+from pipelines.figures import figure_html, write_html
 from pipelines.liveness import mark_stale_runs, tracked_run
 from pipelines.partial import resumable_run
 from pipelines.runners import one_torch_thread
@@ -337,5 +337,5 @@ def bench_ddopg(
         mlflow.log_artifact(str(out))
         mlflow.log_artifact(str(out.with_suffix(".md")))
         for name, figure in figures.items():
-            mlflow.log_text(figure.to_html(include_plotlyjs="cdn"), f"figures/{name}")
+            mlflow.log_text(figure_html(figure), f"figures/{name}")
     return result

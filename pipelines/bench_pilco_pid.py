@@ -20,7 +20,7 @@ from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 from prefect.task_runners import ThreadPoolTaskRunner
 
-from pipelines.figures import write_html
+from pipelines.figures import figure_html, write_html
 from pipelines.liveness import mark_stale_runs, tracked_run
 from pipelines.partial import resumable_run
 from pipelines.policy_registry import dynamics_layout, register_iteration
@@ -421,7 +421,7 @@ def bench_pilco_pid(
         tmp.replace(out)
         mlflow.log_artifact(str(out))
         for name, figure in figures.items():  # plotly.js from its CDN inside MLflow's viewer
-            mlflow.log_text(figure.to_html(include_plotlyjs="cdn"), f"figures/{name}")
+            mlflow.log_text(figure_html(figure), f"figures/{name}")
     return result
 
 

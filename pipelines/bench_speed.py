@@ -363,7 +363,7 @@ def bench_speed(names: list[str], repeats: int, store: Path, out_json: Path) -> 
         tmp = out_json.with_name(out_json.name + ".tmp")
         tmp.write_text(json.dumps(result, indent=2))
         tmp.replace(out_json)
-        html = write_html(speed_figure(result["rows"]), out_json.with_suffix(".html"), embed=True)
+        html = write_html(speed_figure(result["rows"]), out_json.with_suffix(".html"))
         for path in (out_json, html):
             mlflow.log_artifact(str(path))
     return result

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import pandas as pd
 import plotly.graph_objects as go
+import plotly.offline
 from plotly.subplots import make_subplots
 
 from sysid.evaluate import ExperimentPrediction
@@ -48,12 +50,34 @@ def prediction_figure(
     return figure
 
 
-def write_html(figure: go.Figure, path: Path, *, embed: bool = False) -> Path:
-    """Write an HTML file that loads plotly.min.js from its own folder (no network needed),
-    or with ``embed`` holds it (one self-contained file of ~5 MB, for an MLflow artifact)."""
+BASIC_BUNDLE = Path(__file__).with_name("assets") / "plotly-basic.min.js"
+"""plotly.js's partial bundle of the trace types in :data:`BASIC_TRACES` (assets/README.md)."""
+BASIC_TRACES = frozenset({"scatter", "bar", "pie"})
+
+
+@functools.cache
+def _plotly_js(basic: bool) -> str:
+    return BASIC_BUNDLE.read_text(encoding="utf-8") if basic else plotly.offline.get_plotlyjs()
+
+
+def figure_html(figure: go.Figure) -> str:
+    """A self-contained HTML page of ``figure``: plotly.js inside it (the 1.2 MB basic
+    bundle where it covers the figure's traces, else the full 4.8 MB one), so it renders
+    with no network, in the MLflow UI's artifact view as in a browser."""
+    basic = {trace.type for trace in figure.data} <= BASIC_TRACES
+    page: str = figure.to_html(include_plotlyjs=False, full_html=True)
+    if "</head>" not in page:  # plotly changed its template: fail loudly, not blank figures
+        raise RuntimeError("plotly's HTML has no </head> to put plotly.js before")
+    # (neither bundle contains "</script", which would end the element early)
+    script = f'<script type="text/javascript">{_plotly_js(basic)}</script>'
+    return page.replace("</head>", script + "</head>", 1)
+
+
+def write_html(figure: go.Figure, path: Path) -> Path:
+    """Write :func:`figure_html` to ``path`` (through a temporary file)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".html.tmp")
-    figure.write_html(tmp, include_plotlyjs=True if embed else "directory", full_html=True)
+    tmp.write_text(figure_html(figure), encoding="utf-8")
     tmp.replace(path)
     return path
 

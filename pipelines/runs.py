@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from pipelines.figures import learning_curve_figure, prediction_figure
+from pipelines.figures import learning_curve_figure, prediction_figure, write_html
 from pipelines.liveness import tracked_run
 from pipelines.registry import log_pyfunc, register, registered_name
 from pipelines.training import TrainingResult
@@ -113,14 +113,13 @@ def record_training(
                     result.predictions,
                     spec.outputs,
                 )
-                figure.write_html(tmp / "prediction.html", include_plotlyjs="cdn")
+                write_html(figure, tmp / "prediction.html")
                 frame = predictions_frame(result.predictions, spec.outputs)
                 frame.to_parquet(tmp / "predictions.parquet", index=False)
             curve = curve_frame(result.curve)
             curve.to_parquet(tmp / "learning_curve.parquet", index=False)
-            learning_curve_figure(f"{title} learning curve", curve).write_html(
-                tmp / "learning_curve.html", include_plotlyjs="cdn"
-            )
+            write_html(learning_curve_figure(f"{title} learning curve", curve),
+                       tmp / "learning_curve.html")  # fmt: skip
             mlflow.log_artifacts(str(tmp))
             model_folder = save_model(result.trained_model(), tmp / "model-files" / "model")
             model_uri = log_pyfunc(model_folder, spec)

@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 from pipelines.bench_pilco_pid import bench_pilco_pid
 from pipelines.cli import app
 from sysid.data import list_datasets, read_dataset, stored_sha256
+from tests.pages import assert_pages_self_contained
 
 
 def test_benchmark_rows_figures_store_and_runs(tmp_path: Path, own_tracking_store: str) -> None:
@@ -41,6 +42,7 @@ def test_benchmark_rows_figures_store_and_runs(tmp_path: Path, own_tracking_stor
     figures = tmp_path / "pid-figures"
     assert (figures / "cost.html").stat().st_size > 1000
     assert (figures / "prediction.html").stat().st_size > 1000
+    assert assert_pages_self_contained(tmp_path) == 4  # the two written and the two logged
     assert list_datasets(store) == [
         "double-integrator-bayes-opt-seed1", "double-integrator-pilco-pid-seed1",
     ]  # fmt: skip

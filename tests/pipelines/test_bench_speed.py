@@ -4,7 +4,6 @@ MLflow run, and the refusals."""
 from __future__ import annotations
 
 import json
-import re
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -16,6 +15,7 @@ from typer.testing import CliRunner
 from pipelines.bench_speed import EXPERIMENT, time_steps
 from pipelines.cli import app
 from tests.conftest import store_with
+from tests.pages import assert_self_contained
 
 runner = CliRunner()
 CHEAP = ("moment-matching", "prssm-reference")
@@ -66,9 +66,8 @@ def test_speed_rows_figure_and_run_through_the_cli(tmp_path: Path, own_tracking_
     for key in ("date", "hostname", "cpu_count", "torch_version", "git_commit"):
         assert machine[key], key
     html = out.with_suffix(".html").read_text()
-    # plotly.js inside the file: no script from a CDN or from a file beside it
-    assert not re.search(r"<script[^>]*\bsrc=", html) and "plotly.js v" in html
-    assert "prssm-reference" in html and not (out.parent / "plotly.min.js").exists()
+    assert_self_contained(html, "speed.html")
+    assert "prssm-reference" in html
     run = mlflow.get_run(data["run_id"])
     assert run.info.status == "FINISHED"
     assert mlflow.get_experiment(run.info.experiment_id).name == EXPERIMENT

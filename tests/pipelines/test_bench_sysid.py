@@ -18,6 +18,7 @@ from sysid.data import DataError, Dataset, Protocol, write_dataset
 from sysid.models import model_configuration
 from sysid.prssm import PRSSM
 from tests.conftest import make_experiment, store_with
+from tests.pages import assert_pages_self_contained
 
 
 def test_benchmark_outputs(tmp_path: Path) -> None:
@@ -59,7 +60,7 @@ def test_benchmark_outputs(tmp_path: Path) -> None:
     table = out.with_suffix(".md").read_text()
     assert table.splitlines()[0] == "| dataset | arx | gp-narx |" and "**" in table
     assert (tmp_path / "bench-figures" / "synthetic3-gp-narx.html").stat().st_size > 1000
-    assert (tmp_path / "bench-figures" / "plotly.min.js").exists()
+    assert assert_pages_self_contained(tmp_path) == 2 + 1  # figures, the summary table
     assert "<table" in out.with_suffix(".html").read_text()
 
 

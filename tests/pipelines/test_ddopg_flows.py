@@ -19,6 +19,7 @@ from pipelines.train_ddopg import load_registered, train_ddopg
 from policies.ddopg import rollout
 from policies.environments import make_env
 from policies.learning_curve import LearningCurve
+from tests.pages import assert_pages_self_contained
 
 runner = CliRunner()
 
@@ -42,6 +43,7 @@ def test_bench_writes_rows_curves_figures_and_runs(tmp_path: Path, own_tracking_
     assert result["config"]["ddopg"]["cartpole/ddopg"]["sigma"] == 1.0
     assert "| cartpole | ppo | 1 |" in out.with_suffix(".md").read_text()
     assert (tmp_path / "ddopg-figures" / "cartpole.html").stat().st_size > 1000
+    assert assert_pages_self_contained(tmp_path) == 2  # written and logged
     runs = mlflow.search_runs(filter_string="tags.env = 'cartpole'", search_all_experiments=True)
     assert sorted(runs["tags.algo"]) == ["ddopg", "ppo", "reinforce"]
     ddopg_run = runs[runs["tags.algo"] == "ddopg"]["run_id"].iloc[0]

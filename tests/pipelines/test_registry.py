@@ -15,6 +15,7 @@ from pipelines.training import train_and_evaluate
 from sysid.data import read_dataset
 from sysid.persistence import save_model
 from tests.conftest import REPO, store_with
+from tests.pages import assert_pages_self_contained
 
 TINY = {
     "gp-narx": {"num_inducing": 20, "num_steps": 20},
@@ -69,6 +70,9 @@ def test_runs_record_everything_and_champions_reload_in_a_fresh_process(
     expected = {"prediction.html", "predictions.parquet", "learning_curve.parquet", "model"}
     assert expected <= artifacts | {"model"}
     assert "learning_curve.html" in artifacts
+    # every page renders offline: per model the two logged figures and the one written beside
+    # the JSON; the summary page, written and logged
+    assert assert_pages_self_contained(tmp_path) == 3 * len(models) + 2
     # a new interpreter with nothing of this one's state: the logged RMSE comes back exactly
     names = [f"synthetic3-{m}" for m in models]
     verify = subprocess.run(
