@@ -15,86 +15,20 @@ history (the first ``L - 1`` rows, without a history, are NaN).
 from __future__ import annotations
 
 import tempfile
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import pandas as pd
-import torch
-
+from pipelines.predictors import prefixed
 from pipelines.registry import log_deft_model, register
 from policies.persistence import (
     SavedDynamics,
     SavedPolicy,
-    load_dynamics,
-    load_policy,
     save_dynamics,
     save_policy,
 )
 from policies.plants.base import Plant
 
 COST_TAG = "experienced_cost"
-
-
-def _columns(plant_outputs: list[str], prefix: str) -> list[str]:
-    return [f"{prefix}.{name}" for name in plant_outputs]
-
-
-def policy_predictor(folder: str) -> Callable[[pd.DataFrame], pd.DataFrame]:
-    policy = load_policy(folder)
-    outputs = policy_outputs(folder)
-
-    def predict(frame: pd.DataFrame) -> pd.DataFrame:
-        y_cols = _columns(outputs["outputs"], "y")
-        if missing := [c for c in y_cols if c not in frame]:
-            raise ValueError(f"policy input lacks columns {missing}")
-        controlled = [outputs["outputs"][k] for k in policy.error_index]
-        goal_cols = _columns(controlled, "goal")
-        goal = frame[goal_cols].to_numpy() if all(c in frame for c in goal_cols) else None
-        y = frame[y_cols].to_numpy(np.float64)
-        goals = goal if goal is not None else np.zeros((len(y), len(controlled)))
-        u = policy.commands(y, goals)
-        return pd.DataFrame(u, columns=_columns(outputs["inputs"], "u"), index=frame.index)
-
-    return predict
-
-
-def policy_outputs(folder: str | Path) -> dict[str, list[str]]:
-    import json
-
-    channels: dict[str, list[str]] = json.loads((Path(folder) / "channels.json").read_text())
-    return channels
-
-
-def dynamics_predictor(folder: str) -> Callable[[pd.DataFrame], pd.DataFrame]:
-    saved = load_dynamics(folder)
-    layout = saved.layout
-
-    def predict(frame: pd.DataFrame) -> pd.DataFrame:
-        u_cols, y_cols = _columns(layout["inputs"], "u"), _columns(layout["outputs"], "y")
-        if missing := [c for c in u_cols + y_cols if c not in frame]:
-            raise ValueError(f"dynamics input lacks columns {missing}")
-        u = torch.as_tensor(frame[u_cols].to_numpy(np.float64))
-        y = torch.as_tensor(frame[y_cols].to_numpy(np.float64))
-        hy, hu = layout["history_y"], layout["history_u"]
-        lag = max(hy, hu)
-        # regressors predict y_t from rows < t: append a dummy row to predict after the last
-        with torch.no_grad():
-            one_step = saved.model.predict_one_step(torch.cat([u, u[-1:]]), torch.cat([y, y[-1:]]))
-        dy = y.shape[1]
-        mean, std = one_step.mean, one_step.var.sqrt()
-        pad = np.full((lag - 1, dy), np.nan)
-        columns = {
-            f"mean.{c}": np.concatenate([pad[:, k], mean[:, k].numpy()])
-            for k, c in enumerate(y_cols)
-        }
-        columns |= {
-            f"std.{c}": np.concatenate([pad[:, k], std[:, k].numpy()]) for k, c in enumerate(y_cols)
-        }
-        return pd.DataFrame(columns, index=frame.index)
-
-    return predict
 
 
 def column_signature(inputs: list[str], outputs: list[str], optional: tuple[str, ...] = ()) -> Any:
@@ -134,7 +68,7 @@ def register_dynamics(
     layout = dynamics.layout | {"inputs": inputs, "outputs": outputs}
     with tempfile.TemporaryDirectory(prefix="deft-dynamics-") as folder:
         saved = save_dynamics(SavedDynamics(dynamics.model, layout), Path(folder) / "dynamics")
-        y_cols, u_cols = _columns(outputs, "y"), _columns(inputs, "u")
+        y_cols, u_cols = prefixed(outputs, "y"), prefixed(inputs, "u")
         signature = column_signature(
             u_cols + y_cols, [f"{k}.{c}" for k in ("mean", "std") for c in y_cols]
         )
@@ -178,7 +112,7 @@ def register_iteration(
         )
         controlled = [outputs[k] for k in policy.error_index]
         pol_sig = column_signature(
-            _columns(outputs, "y"), _columns(inputs, "u"), tuple(_columns(controlled, "goal"))
+            prefixed(outputs, "y"), prefixed(inputs, "u"), tuple(prefixed(controlled, "goal"))
         )
         pol_uri = log_deft_model(
             "policy", pol_folder, pol_sig, name=f"policy-iteration-{iteration}"

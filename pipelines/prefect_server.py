@@ -19,6 +19,7 @@ Files in ``PREFECT_HOME``: ``deft-server.json`` (pid, port, start time, versions
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import os
@@ -196,11 +197,15 @@ def stop_server(timeout: float = 10.0) -> ServerState | None:
     """Stop the recorded local server (SIGTERM, then SIGKILL); the state it had, or ``None``."""
     import psutil
 
-    from pipelines.processes import stop_processes  # it imports this module
-
     state = read_state()
     if state is not None and _alive(state):
-        stop_processes([psutil.Process(state.pid)], timeout)
+        with contextlib.suppress(psutil.NoSuchProcess):
+            server = psutil.Process(state.pid)
+            server.terminate()
+            try:
+                server.wait(timeout)
+            except psutil.TimeoutExpired:
+                server.kill()
     else:
         state = None
     _path("server.json").unlink(missing_ok=True)

@@ -22,6 +22,7 @@ import numpy as np
 import pandas as pd
 from mlflow.pyfunc.model import PythonModel, PythonModelContext
 
+from pipelines.predictors import ddopg_predictor, dynamics_predictor, policy_predictor
 from sysid.persistence import ModelSpec, TrainedModel, load_model
 
 CHAMPION = "champion"
@@ -44,18 +45,16 @@ class DeftModel(PythonModel):
         self.predictor: Any = None
 
     def load_context(self, context: PythonModelContext) -> None:
-        from pipelines import policy_registry, train_ddopg
-
         artifacts = context.artifacts
         if "model" in artifacts:
             trained = load_model(artifacts["model"])
             self.predictor = lambda frame: predict_frame(trained, frame)
         elif "policy" in artifacts:
-            self.predictor = policy_registry.policy_predictor(artifacts["policy"])
+            self.predictor = policy_predictor(artifacts["policy"])
         elif "pilco_dynamics" in artifacts:
-            self.predictor = policy_registry.dynamics_predictor(artifacts["pilco_dynamics"])
+            self.predictor = dynamics_predictor(artifacts["pilco_dynamics"])
         elif "ddopg_policy" in artifacts:
-            self.predictor = train_ddopg.ddopg_predictor(artifacts["ddopg_policy"])
+            self.predictor = ddopg_predictor(artifacts["ddopg_policy"])
         else:
             raise ValueError(f"no Deft artifact among {sorted(artifacts)}")
 

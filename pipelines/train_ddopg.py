@@ -12,13 +12,10 @@ the deterministic actions ``action.<k>``.
 from __future__ import annotations
 
 import tempfile
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pandas as pd
-import torch
 from prefect import flow
 
 from pipelines.liveness import tracked_run
@@ -28,7 +25,6 @@ from pipelines.tracking import git_commit, use_tracking_store
 from policies.ddopg import Ddopg, DdopgConfig, default_config
 from policies.ddopg_persistence import SavedDdopg, load_ddopg, save_ddopg
 from policies.environments import horizon_of, make_env
-from policies.mlp_policy import actions
 
 SCORE_TAG = "negative_return"
 """Registry score (lower is better): minus the final return."""
@@ -36,22 +32,6 @@ SCORE_TAG = "negative_return"
 
 def registered_name(env: str) -> str:
     return f"{env}-ddopg"
-
-
-def ddopg_predictor(folder: str) -> Callable[[pd.DataFrame], pd.DataFrame]:
-    saved = load_ddopg(folder)
-    columns = [f"obs.{k}" for k in range(saved.shape.obs_dim)]
-
-    def predict(frame: pd.DataFrame) -> pd.DataFrame:
-        if missing := [c for c in columns if c not in frame]:
-            raise ValueError(f"policy input lacks columns {missing}")
-        states = torch.tensor(frame[columns].to_numpy(np.float64))  # a copy: pandas may share
-        with torch.no_grad():
-            out = actions(saved.shape, saved.params, states).numpy()
-        names = [f"action.{k}" for k in range(saved.shape.act_dim)]
-        return pd.DataFrame(out, columns=names, index=frame.index)
-
-    return predict
 
 
 def load_registered(model_uri: str) -> SavedDdopg:
