@@ -239,6 +239,41 @@ def datasets_show(name: str, store: StoreOption = DEFAULT_STORE) -> None:
         console.print(line, soft_wrap=True, highlight=False, markup=False)
 
 
+bag_app = typer.Typer(help="Inspect ROS bags before writing a mapping.", no_args_is_help=True)
+app.add_typer(bag_app, name="bag")
+
+
+@bag_app.command("info")
+def bag_info(
+    bag: Annotated[Path, typer.Argument(help="ROS1 .bag, ROS2 .mcap or ROS2 bag folder.")],
+    scan: Annotated[int, typer.Option(help="Messages per topic read for fields.")] = 1000,
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="Also write the listing as JSON.")
+    ] = None,
+) -> None:
+    """Topics, message types, counts and rates, and every numeric field path a mapping can
+    name (with the first values and their spread over the messages read)."""
+    import dataclasses
+    import json
+
+    from pipelines.tables import bag_topic_table
+    from sysid.data.bag_info import bag_info as read_info
+
+    if scan < 1:
+        raise typer.BadParameter("--scan must be at least 1")
+    try:
+        topics = read_info(bag, scan=scan)
+    except DataError as error:
+        _fail(error)
+    for topic in topics:
+        console.print(bag_topic_table(topic))
+    if json_out is not None:
+        tmp = json_out.with_name(json_out.name + ".tmp")
+        tmp.write_text(json.dumps([dataclasses.asdict(t) for t in topics], indent=2))
+        tmp.replace(json_out)
+        console.print(f"wrote {json_out}", highlight=False)
+
+
 bench_app = typer.Typer(help="Benchmarks that print and write JSON.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
 

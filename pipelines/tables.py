@@ -5,10 +5,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
+from rich.markup import escape
 from rich.table import Table
 
 if TYPE_CHECKING:  # the ingest flow imports Prefect: keep `deft datasets list` fast
     from pipelines.ingest import ManifestRow
+    from sysid.data.bag_info import TopicInfo
 
 
 def _samples(description: dict[str, Any], split: str) -> int:
@@ -98,4 +100,20 @@ def manifest_table(manifest: Sequence[ManifestRow]) -> Table:
         if row["status"] == "replaced":
             detail += f" (was {row['previous_sha256'][:16] or 'incomplete'})"
         table.add_row(row["dataset"], row["status"], str(row["rows"]), detail)
+    return table
+
+
+def bag_topic_table(topic: TopicInfo) -> Table:
+    """One topic of :func:`sysid.data.bag_info.bag_info`: its numeric fields."""
+    rate = f"{topic.rate_hz:.1f} Hz" if topic.rate_hz is not None else "one message"
+    stamps = f"; stamps: {', '.join(topic.stamps)}" if topic.stamps else ""
+    title = f"{topic.topic} ({topic.msgtype}): {topic.count} messages, {rate}{stamps}"
+    table = Table(title=escape(title), title_justify="left")
+    table.add_column("field", no_wrap=True)
+    table.add_column("first values")
+    table.add_column(f"std (first {topic.scanned})" if topic.scanned < topic.count else "std")
+    for field in topic.fields:
+        path = f"{field.path} (i < {field.length})" if field.length else field.path
+        values = ", ".join(f"{v:.4g}" for v in field.values)
+        table.add_row(escape(path), values, f"{field.std:.3g}")
     return table

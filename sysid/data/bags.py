@@ -236,6 +236,26 @@ def bag_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def open_bag(bag: Path) -> Any:
+    """An open ``rosbags`` reader of a ROS1 ``.bag``, ROS2 ``.mcap`` or ROS2 bag folder
+    (message types the bag does not define come from ROS2 Humble); the caller closes it.
+
+    Raises:
+        DataError: the bag is missing, empty, truncated or corrupt.
+    """
+    from rosbags.highlevel import AnyReader  # loaded when a bag is read
+    from rosbags.typesys import Stores, get_typestore
+
+    if not bag.exists():
+        raise DataError(bag, "bag not found")
+    try:
+        reader = AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+        reader.open()
+    except Exception as error:  # rosbags raises several types for corrupt headers
+        raise DataError(bag, f"cannot open bag (empty, truncated or corrupt?): {error}") from error
+    return reader
+
+
 def read_channels(
     bag: Path, mapping: BagMapping, mapping_path: Path
 ) -> tuple[list[NDArray[np.int64]], list[NDArray[np.float64]], int]:
@@ -247,14 +267,7 @@ def read_channels(
     """
     times: list[list[int]] = [[] for _ in mapping.channels]
     values: list[list[float]] = [[] for _ in mapping.channels]
-    from rosbags.highlevel import AnyReader  # loaded when a bag is read
-    from rosbags.typesys import Stores, get_typestore
-
-    try:
-        reader = AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
-        reader.open()
-    except Exception as error:  # rosbags raises several types for corrupt headers
-        raise DataError(bag, f"cannot open bag (empty, truncated or corrupt?): {error}") from error
+    reader = open_bag(bag)
     try:
         available = {c.topic: c.msgtype for c in reader.connections}
         for source in mapping.channels:
@@ -385,8 +398,6 @@ def read_bag(
     """
     bag, mapping_path = Path(bag), Path(mapping_path)
     mapping = load_mapping(mapping_path)
-    if not bag.exists():
-        raise DataError(bag, "bag not found")
     times_ns, values, reference = read_channels(bag, mapping, mapping_path)
     for src, t, v in zip(mapping.channels, times_ns, values, strict=True):
         _check_channel(bag, src, t, v, mapping.clock)
