@@ -61,8 +61,54 @@ def summarize(rows: list[BenchmarkRow]) -> list[dict[str, Any]]:
                 continue
             values = np.array(raw)
             entry[f"{key}_mean"], entry[f"{key}_std"] = float(values.mean()), float(values.std())
+        entry["per_output"] = _per_output_summary(group)
         summary.append(entry)
     return summary
+
+
+OUTPUT_METRICS = ("rmse", "nrmse", "nll", "coverage95")
+"""Per-output scores of a row (:class:`sysid.evaluate.OutputMetrics`)."""
+
+
+def _per_output_summary(group: list[BenchmarkRow]) -> dict[str, dict[str, float]] | None:
+    """Output -> ``<metric>_mean``, ``<metric>_std`` over the seeds (``None`` when a seed
+    diverged or the rows predate per-output scores)."""
+    if any(r.per_output is None for r in group):
+        return None
+    outputs = list(group[0].per_output or {})
+    return {
+        o: {
+            f"{k}_{stat}": float(getattr(np, stat)([(r.per_output or {})[o][k] for r in group]))
+            for k in OUTPUT_METRICS
+            for stat in ("mean", "std")
+        }
+        for o in outputs
+    }
+
+
+def per_output_markdown(summary: list[dict[str, Any]]) -> str:
+    """For datasets with several outputs: one row per (dataset, output, model) with RMSE
+    (original units), NRMSE (by the output's training std), NLL and coverage, ``mean
+    (std)``; the lowest NRMSE per output in bold. Empty when every dataset has one output."""
+    multi = [s for s in summary if s.get("per_output") and len(s["per_output"]) > 1]
+    if not multi:
+        return ""
+    lines = [
+        "| dataset | output | model | RMSE | NRMSE | NLL | coverage95 |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for dataset in dict.fromkeys(s["dataset"] for s in multi):
+        entries = [s for s in multi if s["dataset"] == dataset]
+        for output in entries[0]["per_output"]:
+            best = min(entries, key=lambda s: s["per_output"][output]["nrmse_mean"])
+            for s in entries:
+                scores = s["per_output"][output]
+                cells = [f"{scores[f'{k}_mean']:.3f} ({scores[f'{k}_std']:.3f})"
+                         for k in OUTPUT_METRICS]  # fmt: skip
+                if s is best:
+                    cells[1] = f"**{cells[1]}**"
+                lines.append(f"| {dataset} | {output} | {s['model']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def markdown_table(summary: list[dict[str, Any]], metric: str = "rmse") -> str:
@@ -90,6 +136,13 @@ def markdown_table(summary: list[dict[str, Any]], metric: str = "rmse") -> str:
     return "\n".join(lines) + "\n"
 
 
+def benchmark_markdown(summary: list[dict[str, Any]]) -> str:
+    """:func:`markdown_table` of the pooled RMSE, then :func:`per_output_markdown` where a
+    dataset has several outputs."""
+    per_output = per_output_markdown(summary)
+    return markdown_table(summary) + (f"\nPer output:\n\n{per_output}" if per_output else "")
+
+
 def comparison_html(summary: list[dict[str, Any]], metric: str = "rmse") -> str:
     """The Table 2 layout as an HTML page: ``mean (std)`` per dataset and model."""
     cells: dict[str, dict[str, str]] = {}
@@ -98,8 +151,21 @@ def comparison_html(summary: list[dict[str, Any]], metric: str = "rmse") -> str:
         text = f"{mean:.3f} ({std:.3f})" if mean is not None else f"diverged ({s['diverged']})"
         cells.setdefault(s["dataset"], {})[s["model"]] = text
     table = pd.DataFrame(cells).T.fillna("n.a.").to_html(border=0)
+    rows = [
+        {"dataset": s["dataset"], "output": o, "model": s["model"]}
+        | {k: f"{v[f'{k}_mean']:.3f} ({v[f'{k}_std']:.3f})" for k in OUTPUT_METRICS}
+        for s in summary
+        if s.get("per_output") and len(s["per_output"]) > 1
+        for o, v in s["per_output"].items()
+    ]
+    per_output = (
+        "<h2>Per output (datasets with several), mean (std) over seeds; NRMSE: RMSE over the "
+        f"output's training std</h2>{pd.DataFrame(rows).to_html(border=0, index=False)}"
+        if rows else ""
+    )  # fmt: skip
     return (
-        f"<html><body><h2>Free-simulation {metric}, mean (std) over seeds</h2>{table}</body></html>"
+        f"<html><body><h2>Free-simulation {metric}, mean (std) over seeds</h2>{table}"
+        f"{per_output}</body></html>"
     )
 
 
@@ -200,7 +266,7 @@ def bench_sysid(
         result_json = {"rows": rows, "summary": summary, "config": config}
         out.parent.mkdir(parents=True, exist_ok=True)
         _write_atomic(out, json.dumps(result_json, indent=2))
-        _write_atomic(out.with_suffix(".md"), markdown_table(summary))
+        _write_atomic(out.with_suffix(".md"), benchmark_markdown(summary))
         _write_atomic(out.with_suffix(".html"), comparison_html(summary))
         for path in (out, out.with_suffix(".md"), out.with_suffix(".html")):
             mlflow.log_artifact(str(path))

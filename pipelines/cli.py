@@ -371,7 +371,7 @@ def bench_sysid(
     except DataError as error:
         _fail(error)
     _use_prefect()
-    from pipelines.bench_sysid import markdown_table, run_benchmark
+    from pipelines.bench_sysid import benchmark_markdown, run_benchmark
 
     try:
         result = run_benchmark(
@@ -381,7 +381,7 @@ def bench_sysid(
         )  # fmt: skip
     except DataError as error:  # a partial file of another configuration to resume
         _fail(error)
-    console.print(markdown_table(result["summary"]), soft_wrap=True, markup=False)
+    console.print(benchmark_markdown(result["summary"]), soft_wrap=True, markup=False)
     console.print(
         f"wrote {json_path}, {json_path.with_suffix('.md')}, .html and figures; "
         "runs in MLflow (`deft ui`)",
@@ -789,7 +789,7 @@ def demo(
     run_ingest(entries, store)
     datasets_list(store)
     _use_prefect()
-    from pipelines.bench_sysid import markdown_table, run_benchmark
+    from pipelines.bench_sysid import benchmark_markdown, run_benchmark
     from pipelines.registry import champions
     from pipelines.report import write_report
 
@@ -798,7 +798,7 @@ def demo(
     result = run_benchmark(
         DEMO_DATASETS, list(MODEL_FAMILIES), [1], out_json, store, options=DEMO_OPTIONS
     )
-    console.print(markdown_table(result["summary"]), soft_wrap=True, markup=False)
+    console.print(benchmark_markdown(result["summary"]), soft_wrap=True, markup=False)
     # a fresh process proves the registered models load without this process' state
     verify = subprocess.run(
         [sys.executable, "-m", "pipelines.cli", "models", "verify", "--store", str(store)],

@@ -99,6 +99,8 @@ def record_training(
             "train_seconds": row.train_seconds, "predict_seconds": row.predict_seconds,
             "iterations": float(row.iterations),
         }  # fmt: skip
+        for output, values in (row.per_output or {}).items():  # rmse/y.yaw_rate, ...
+            scores |= {f"{metric}/{output}": value for metric, value in values.items()}
         mlflow.log_metrics({k: v for k, v in scores.items() if v is not None})
         if row.failure is not None:
             mlflow.set_tag("failure", row.failure)

@@ -7,7 +7,7 @@ thread or on a Dask worker; the caller records the result.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import pyro
@@ -49,6 +49,9 @@ class BenchmarkRow:
     note: str | None = None
     """What the training had to recover from (a GP fit restarted after a non-finite
     evaluation), if anything."""
+    per_output: dict[str, dict[str, float]] | None = None
+    """Output column -> its ``rmse``, ``nrmse`` (by the training std), ``nll`` and
+    ``coverage95`` (:class:`sysid.evaluate.OutputMetrics`); ``None``: diverged."""
 
 
 @dataclass
@@ -114,11 +117,16 @@ def _train_and_evaluate(
     except FloatingPointError as error:  # an unstable model's free simulation diverged
         failure = str(error)
     predict_seconds = time.perf_counter() - start
-    score = metrics(predictions) if predictions is not None else None
+    train_std = dataset.normalization.y_std
+    score = metrics(predictions, train_std) if predictions is not None else None
+    per_output = (
+        {c.column: asdict(m) for c, m in zip(dataset.outputs, score.per_output, strict=True)}
+        if score else None
+    )  # fmt: skip
     row = BenchmarkRow(
         dataset.name, model_name, seed,
         score.rmse if score else None, score.nll if score else None,
         score.coverage95 if score else None,
-        train_seconds, predict_seconds, iterations, speed, failure, model.fit_note,
+        train_seconds, predict_seconds, iterations, speed, failure, model.fit_note, per_output,
     )  # fmt: skip
     return TrainingResult(row, spec, configuration, model.state_tensors(), curve, predictions)

@@ -7,7 +7,10 @@ training statistics and predictions un-normalized. Metrics pool the predicted sa
 
 - ``rmse``: root mean squared error over samples and outputs;
 - ``nll``: Gaussian negative log predictive density per sample (summed over outputs);
-- ``coverage95``: share of (sample, output) pairs inside mean +/- 1.96 std.
+- ``coverage95``: share of (sample, output) pairs inside mean +/- 1.96 std;
+- per output (:class:`OutputMetrics`): the same three, and ``nrmse``, the output's RMSE
+  divided by its training std, so outputs in different units compare (a pooled RMSE in
+  original units is ruled by the output with the largest numbers).
 """
 
 from __future__ import annotations
@@ -35,10 +38,24 @@ class Simulator(Protocol):
 
 
 @dataclass(frozen=True)
+class OutputMetrics:
+    """One output's scores over the predicted samples."""
+
+    rmse: float
+    """Original units."""
+    nrmse: float
+    """RMSE divided by the output's training std."""
+    nll: float
+    coverage95: float
+
+
+@dataclass(frozen=True)
 class Metrics:
     rmse: float
     nll: float
     coverage95: float
+    per_output: tuple[OutputMetrics, ...] = ()
+    """In the dataset's output order."""
 
 
 @dataclass(frozen=True)
@@ -136,15 +153,31 @@ def pooled_rmse(pairs: list[tuple[Tensor, Tensor]]) -> float:
     return math.sqrt(sq / count)
 
 
-def metrics(predictions: list[ExperimentPrediction]) -> Metrics:
-    """RMSE, NLL per sample and 95 % coverage over the predicted samples."""
+def metrics(
+    predictions: list[ExperimentPrediction], train_std: NDArray[np.float64] | None = None
+) -> Metrics:
+    """RMSE, NLL per sample and 95 % coverage over the predicted samples, pooled and per
+    output (``train_std``, shape ``(Dy,)``, scales the per-output ``nrmse``; 1 without it)."""
     y = np.concatenate([p.y[p.lag :] for p in predictions])
     mean = np.concatenate([p.mean[p.lag :] for p in predictions])
     std = np.concatenate([p.std[p.lag :] for p in predictions])
     err = y - mean
     nll = 0.5 * ((err / std) ** 2 + np.log(2 * math.pi * std**2))
+    inside = np.abs(err) <= 1.96 * std
+    rmse = np.sqrt(np.mean(err**2, axis=0))
+    scale = np.ones(y.shape[1]) if train_std is None else np.asarray(train_std, np.float64)
+    per_output = tuple(
+        OutputMetrics(
+            float(rmse[k]),
+            float(rmse[k] / scale[k]),
+            float(nll[:, k].mean()),
+            float(inside[:, k].mean()),
+        )
+        for k in range(y.shape[1])
+    )
     return Metrics(
         rmse=float(np.sqrt(np.mean(err**2))),
         nll=float(nll.sum(axis=1).mean()),
-        coverage95=float(np.mean(np.abs(err) <= 1.96 * std)),
+        coverage95=float(np.mean(inside)),
+        per_output=per_output,
     )

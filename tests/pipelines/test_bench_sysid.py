@@ -14,7 +14,7 @@ import typer
 from pipelines.bench_sysid import bench_sysid, markdown_table, run_benchmark
 from pipelines.cli import parse_seeds
 from pipelines.training import train_and_evaluate
-from sysid.data import DataError, Dataset, Protocol, write_dataset
+from sysid.data import DataError, Dataset, Protocol, read_dataset, write_dataset
 from sysid.models import model_configuration
 from sysid.prssm import PRSSM
 from tests.conftest import make_experiment, store_with
@@ -47,6 +47,7 @@ def test_benchmark_outputs(tmp_path: Path) -> None:
             "seconds_per_1000_iterations",
             "failure",
             "note",
+            "per_output",
             "run_id",
             "registered_model",
             "registered_version",
@@ -85,6 +86,41 @@ def test_benchmark_is_tracked_as_parent_and_nested_runs(tmp_path: Path) -> None:
         assert child["params.dataset"] == "synthetic2" and len(child["params.dataset_sha256"]) == 64
     artifacts = {a.path for a in mlflow.MlflowClient().list_artifacts(parent_id)}
     assert {"tracked.json", "tracked.md", "tracked.html"} <= artifacts
+
+
+def test_multi_output_rows_tables_and_runs_carry_per_output_scores(tmp_path: Path) -> None:
+    import mlflow
+
+    store = store_with(tmp_path / "store", "jackal")  # yaw rate (rad/s), acceleration (m/s^2)
+    out = tmp_path / "robot.json"
+    result = run_benchmark(["jackal"], ["mean", "arx"], [1], out, store)
+    outputs = ["y.yaw_rate", "y.accel_x"]
+    train = np.concatenate([e.y for e in read_dataset(store, "jackal").split("train")])
+    for row in result["rows"]:
+        scores = row["per_output"]
+        assert list(scores) == outputs
+        # equal sample counts per output: the pooled MSE is the mean of the outputs' MSEs
+        pooled = np.mean([scores[o]["rmse"] ** 2 for o in outputs])
+        assert row["rmse"] ** 2 == pytest.approx(pooled, rel=1e-12)
+        for k, o in enumerate(outputs):
+            nrmse = scores[o]["rmse"] / train[:, k].std()
+            assert scores[o]["nrmse"] == pytest.approx(nrmse, rel=1e-12)
+            assert 0 <= scores[o]["coverage95"] <= 1
+        run = mlflow.get_run(row["run_id"])
+        assert run.data.metrics["nrmse/y.yaw_rate"] == scores["y.yaw_rate"]["nrmse"]
+    mean_row = next(r for r in result["rows"] if r["model"] == "mean")
+    # predicting the training mean: NRMSE is about 1 on each output, whatever its unit
+    for o in outputs:
+        assert 0.5 < mean_row["per_output"][o]["nrmse"] < 2.0
+    summary = {s["model"]: s for s in result["summary"]}
+    assert (
+        summary["arx"]["per_output"]["y.accel_x"]["rmse_mean"]
+        == (result["rows"][1]["per_output"]["y.accel_x"]["rmse"])
+    )
+    table = out.with_suffix(".md").read_text()
+    assert "| dataset | output | model | RMSE | NRMSE | NLL | coverage95 |" in table
+    assert sum(line.startswith("| jackal | y.") for line in table.splitlines()) == 4
+    assert "NRMSE" in out.with_suffix(".html").read_text()
 
 
 def test_prssm_rows_report_iteration_speed(tmp_path: Path) -> None:

@@ -28,6 +28,30 @@ def test_metrics_closed_form() -> None:
     assert math.isclose(score.coverage95, 2 / 3)  # the last error is 2 std
 
 
+def test_per_output_metrics_closed_form() -> None:
+    """Two outputs in units a factor 1000 apart: the pooled RMSE sees only the large one,
+    the per-output NRMSE (by the training std) ranks both alike."""
+    y = np.array([[0.0, 0.0], [1.0, 1000.0], [2.0, 2000.0]])
+    mean = np.array([[0.0, 0.0], [1.5, 1000.0], [2.0, 3000.0]])
+    std = np.array([[1.0, 1000.0], [0.25, 1000.0], [1.0, 100.0]])
+    prediction = ExperimentPrediction("e", np.arange(3.0), y, mean, std, lag=1)
+    small, large = metrics([prediction], train_std=np.array([0.5, 1000.0])).per_output
+    assert math.isclose(small.rmse, math.sqrt(0.25 / 2)) and math.isclose(
+        large.rmse, math.sqrt(1e6 / 2)
+    )
+    assert math.isclose(small.nrmse, small.rmse / 0.5) and math.isclose(
+        large.nrmse, large.rmse / 1000
+    )
+    assert (small.coverage95, large.coverage95) == (0.5, 0.5)  # 2 std and 10 std outside
+    gauss = lambda e, s: 0.5 * (e**2 / s**2 + math.log(2 * math.pi * s**2))  # noqa: E731
+    assert math.isclose(small.nll, (gauss(0.5, 0.25) + gauss(0.0, 1.0)) / 2)
+    assert math.isclose(large.nll, (gauss(0.0, 1000.0) + gauss(1000.0, 100.0)) / 2)
+    pooled = metrics([prediction])
+    assert math.isclose(pooled.rmse**2, (small.rmse**2 + large.rmse**2) / 2)
+    assert math.isclose(pooled.nll, small.nll + large.nll)  # summed over outputs
+    assert pooled.per_output[0].nrmse == pooled.per_output[0].rmse  # no std given: 1
+
+
 class Persistence:
     """Predicts the last given output forever, with unit variance (normalized units)."""
 
