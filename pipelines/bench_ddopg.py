@@ -26,13 +26,13 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from pipelines.figures import figure_html, write_html
 from pipelines.liveness import mark_stale_runs, tracked_run
 from pipelines.partial import resumable_run
-from pipelines.runners import one_torch_thread
 from pipelines.tracking import git_commit, use_tracking_store
 from policies.ddopg import Ddopg, DdopgConfig, default_config
 from policies.environments import horizon_of, make_env
 from policies.learning_curve import LearningCurve
 from policies.ppo_baseline import train_ppo
 from policies.reinforce import train_reinforce
+from sysid.reproducible import one_torch_thread
 
 ALGORITHMS = ("ddopg", "reinforce", "ppo")
 THESIS_SEEDS = (404, 931, 159, 380, 858, 708, 16, 448, 136, 989)

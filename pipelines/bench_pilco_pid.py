@@ -24,7 +24,7 @@ from pipelines.figures import figure_html, write_html
 from pipelines.liveness import mark_stale_runs, tracked_run
 from pipelines.partial import resumable_run
 from pipelines.policy_registry import dynamics_layout, register_iteration
-from pipelines.runners import Runner, one_torch_thread, task_runner
+from pipelines.runners import Runner, task_runner
 from pipelines.tracking import git_commit, log_dataset_input, use_tracking_store
 from policies.bo_pid import tune_by_bayesian_optimization
 from policies.persistence import SavedDynamics, SavedPolicy
@@ -33,6 +33,7 @@ from policies.plants import make_plant
 from policies.recording import rollouts_dataset
 from policies.trials import largest_push, tracking_trial
 from sysid.data import write_dataset
+from sysid.reproducible import one_torch_thread
 
 METHODS = ("pilco-pid", "bayes-opt")
 BO_BOUND = 1.0
@@ -96,7 +97,7 @@ def tune_job(
     ``budget``, the rollouts and plant seconds PILCO-PID used on the same seed, is Bayesian
     optimization's (default: PILCO-PID's largest rollout budget).
 
-    Runs on one torch thread (:func:`pipelines.runners.one_torch_thread`), so the numbers do
+    Runs on one torch thread (:func:`sysid.reproducible.one_torch_thread`), so the numbers do
     not depend on the runner."""
     with one_torch_thread():
         return _tune(plant, method, seed, store, max_iterations, budget)

@@ -5,11 +5,8 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Iterator
-from contextlib import contextmanager
 from typing import Any, Literal
 
-import torch
 from prefect.task_runners import ThreadPoolTaskRunner
 
 Runner = Literal["sequential", "dask"]
@@ -37,16 +34,3 @@ def task_runner(
             "dashboard_address": None,
         }
     )  # fmt: skip
-
-
-@contextmanager
-def one_torch_thread() -> Iterator[None]:
-    """Run a job on one torch thread, then restore the count: the sums of a multi-threaded
-    kernel change with the thread count, and L-BFGS amplifies the last bits, so one thread
-    keeps a job's numbers the same on every runner."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)

@@ -10,10 +10,8 @@ import time
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-import pyro
 from torch import Tensor
 
-from pipelines.runners import one_torch_thread
 from sysid.data import Dataset
 from sysid.evaluate import (
     ExperimentPrediction,
@@ -24,6 +22,7 @@ from sysid.evaluate import (
 )
 from sysid.models import model_configuration
 from sysid.persistence import ModelSpec, TrainedModel
+from sysid.reproducible import one_torch_thread, seeded
 
 
 @dataclass(frozen=True)
@@ -81,21 +80,20 @@ def train_and_evaluate(
 ) -> TrainingResult:
     """Train one model on the training split and evaluate it on the test split.
 
-    Runs on one torch thread (:func:`pipelines.runners.one_torch_thread`), so results are
+    Runs on one torch thread (:func:`sysid.reproducible.one_torch_thread`), so results are
     identical whether the grid runs sequentially, in parallel or on Dask.
 
     Raises:
         ValueError: for an unknown model or option, or test experiments shorter than the
             model's history (before training starts).
     """
-    with one_torch_thread():
+    with one_torch_thread(), seeded(seed):
         return _train_and_evaluate(dataset, model_name, seed, options)
 
 
 def _train_and_evaluate(
     dataset: Dataset, model_name: str, seed: int, options: dict[str, Any] | None
 ) -> TrainingResult:
-    pyro.set_rng_seed(seed)  # seeds torch, numpy and random
     spec = ModelSpec.for_dataset(dataset, model_name, seed, options)
     protocol = dataset.protocol
     configuration = model_configuration(

@@ -52,6 +52,7 @@ from sysid.evaluate import pooled_rmse
 from sysid.gp.kernels import Linear, SquaredExponential
 from sysid.gp.linalg import jitter_cholesky
 from sysid.gp.sparse import Callback
+from sysid.reproducible import seeded
 from sysid.se_rollout import se_rollout
 from sysid.simulate import Predictive, Recording
 
@@ -556,8 +557,16 @@ class PRSSM:
         Returns:
             The loss (negative ELBO per training sample) per step.
         """
+        with seeded(self.seed):  # the recognition network's initialization and sampling
+            return self._fit(recordings, callback, monitor)
+
+    def _fit(
+        self,
+        recordings: list[Recording],
+        callback: Callback | None,
+        monitor: list[Recording] | None,
+    ) -> list[float]:
         u_windows, y_windows = self.subtrajectories(recordings)
-        pyro.set_rng_seed(self.seed)  # the recognition network's initialization and sampling
         self.build(u_windows.shape[-1], y_windows.shape[-1])
         model, guide = self._parts()
         generator = torch.Generator().manual_seed(self.seed)

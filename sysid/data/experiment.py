@@ -10,12 +10,15 @@ from its training split.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from sysid.data.errors import DataError
+
+if TYPE_CHECKING:  # pandas is loaded by the two frame methods alone
+    import pandas as pd
 
 Role = Literal["input", "output"]
 Split = Literal["train", "test"]
@@ -290,3 +293,87 @@ class Dataset:
     def normalization(self) -> Normalization:
         """Statistics of the training split."""
         return Normalization.from_experiments(self.split("train"))
+
+    @classmethod
+    def from_frame(
+        cls,
+        frame: pd.DataFrame,
+        inputs: list[str],
+        outputs: list[str],
+        dt: float,
+        history: tuple[int, int],
+        *,
+        units: dict[str, str] | None = None,
+        name: str = "frame",
+        split: Split = "train",
+        experiment: str | None = "experiment",
+    ) -> Dataset:
+        """A dataset from the columns of a pandas frame, in their own units.
+
+        Args:
+            frame: one row per sample, in time order within each experiment.
+            inputs, outputs: the input and output columns; a name ``u.<name>`` /
+                ``y.<name>`` (the store's) keeps its name, any other becomes ``u.<column>``
+                or ``y.<column>``.
+            dt: sampling period in seconds.
+            history: ``(L_u, L_y)``, the NARX history of the protocol.
+            units: column -> unit (``a.u.`` for the others).
+            split: the split of every experiment.
+            experiment: the column that names each row's experiment (when the frame has
+                it), else one experiment ``name``.
+
+        Raises:
+            DataError: naming the frame and the problem: a missing or non-numeric column,
+                NaN/Inf (with the row), too few samples for the history.
+        """
+        import pandas as pd
+
+        source = f"frame '{name}'"
+        if missing := [c for c in [*inputs, *outputs] if c not in frame.columns]:
+            raise DataError(source, f"no columns {missing} (columns: {list(frame.columns)})")
+        for column in [*inputs, *outputs]:
+            if not pd.api.types.is_numeric_dtype(frame[column]) or frame[column].dtype == bool:
+                raise DataError(source, f"column '{column}' is {frame[column].dtype}, not numeric")
+
+        def channel(column: str, role: Role) -> Channel:
+            prefix = f"{ROLE_PREFIX[role]}."
+            bare = column.removeprefix(prefix)
+            return Channel(bare, role, (units or {}).get(column, "a.u."))
+
+        u_channels = tuple(channel(c, "input") for c in inputs)
+        y_channels = tuple(channel(c, "output") for c in outputs)
+        groups = (
+            list(frame.groupby(experiment, sort=False))
+            if experiment is not None and experiment in frame.columns
+            else [(name, frame)]
+        )
+        experiments = []
+        for key, rows in groups:
+            count = len(rows)
+            t: NDArray[np.float64] = np.arange(count, dtype=np.float64) * dt
+            experiments.append(
+                Experiment(
+                    name=str(key), t=t,
+                    u=rows[inputs].to_numpy(np.float64).reshape(count, len(inputs)),
+                    y=rows[outputs].to_numpy(np.float64), inputs=u_channels, outputs=y_channels,
+                    dt=dt, split=split, provenance=Provenance(source, "-"),
+                )
+            )  # fmt: skip
+        dataset = cls(name, tuple(experiments), Protocol(*history), f"from {source}")
+        dataset.require_history()
+        return dataset
+
+    def to_frame(self) -> pd.DataFrame:
+        """One row per sample: ``experiment``, ``split``, ``t``, then the ``u.*`` and ``y.*``
+        columns (the store's layout), in original units."""
+        import pandas as pd
+
+        frames = [
+            pd.DataFrame(
+                {"experiment": e.name, "split": e.split, "t": e.t}
+                | {c.column: e.u[:, k] for k, c in enumerate(e.inputs)}
+                | {c.column: e.y[:, k] for k, c in enumerate(e.outputs)}
+            )
+            for e in self.experiments
+        ]
+        return pd.concat(frames, ignore_index=True)

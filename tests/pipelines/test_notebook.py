@@ -65,3 +65,6 @@ def test_notebook_reproduces_champion_rmse(
         assert math.isclose(logged_here, logged[name], rel_tol=1e-9)
         assert math.isclose(recomputed, logged[name], rel_tol=1e-6)
     assert "application/vnd.plotly.v1+json" in mimes
+    # section 5 fits GP-NARX with the Python API on the benchmark's options and seed
+    own = re.search(r"own GP-NARX, seed 1: RMSE (\S+)", text)
+    assert own and math.isclose(float(own.group(1)), logged["synthetic3-gp-narx"], rel_tol=1e-9)
