@@ -9,7 +9,8 @@ PROJECT_ROOT = Path(__file__).resolve().parents[1]
 DATASETS = PROJECT_ROOT / "datasets"
 CATALOG = DATASETS / "catalog.yaml"
 RAW_DATA = DATASETS / "raw"
-DEFAULT_STORE = DATASETS / "parquet"
+DEFAULT_STORE = Path(os.environ.get("DEFT_STORE") or DATASETS / "parquet")
+"""The Parquet store every command uses unless given ``--store``; ``DEFT_STORE`` moves it."""
 
 # Flows run against the local Prefect server that Deft starts once and reuses
 # (pipelines.prefect_server); no server to start by hand. Telemetry cannot reach out from

@@ -8,7 +8,7 @@ products per latent dimension and keeps what the backward pass needs (``k``,
 accumulating the gradients of the time-invariant quantities (``K^{-1} z``, ``K^{-1}``, the
 kernel's weights) as it goes. It computes what the autograd graph of
 :meth:`sysid.prssm.TransitionModel.rollout_autograd` computes (checked to 1e-10 relative
-at float64 in ``tests/sysid/test_se_rollout.py``; timings in README, Measured: speed).
+at float64 in ``tests/sysid/test_se_rollout.py``; timings in docs/benchmarks.md, Measured: speed).
 
 The SE kernel is linear in the features ``F = [f, f^2]`` of ``f = [x_t, u_t]``: with
 ``lambda_d = 1 / l_d^2``,

@@ -3,7 +3,7 @@ r"""Free simulation of one SE-kernel GP output by moment matching, fused into co
 MSGP's trajectory loss and GP-NARX's free simulation of a single-output system run one
 moment-matching step per time step on a window of ``D = L_y + L_u D_u`` regressors and
 ``P`` inducing inputs. Under torch every step costs some hundred tensor operations of a
-few microseconds each, which is most of the time (README, Measured: speed). Here the
+few microseconds each, which is most of the time (docs/benchmarks.md, Measured: speed). Here the
 whole trajectory is one autograd node: the forward pass is a compiled loop (numba) over
 the time steps, and the backward pass walks the same steps in reverse with the adjoint of
 the moments (:class:`sysid.gp.moment_matching._SingleMoments`, line by line) and of the
