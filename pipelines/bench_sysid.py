@@ -243,7 +243,7 @@ def bench_sysid(
                 result = futures[key].result()
                 recorded = record_training(
                     result, digests[dataset.name], commit, experiment_id,
-                    parent_run_id=parent.info.run_id,
+                    parent_run_id=parent.info.run_id, store=Path(store),
                 )  # fmt: skip
                 if seed == seeds[0] and result.predictions is not None:
                     title = (

@@ -40,13 +40,25 @@ def process_tags() -> dict[str, str]:
 
 
 @contextmanager
-def tracked_run(**start_run: Any) -> Iterator[ActiveRun]:
+def tracked_run(*, started: float | None = None, **start_run: Any) -> Iterator[ActiveRun]:
     """``mlflow.start_run(**start_run)`` with :func:`process_tags`, ended ``FINISHED``,
-    ``KILLED`` (interrupt or exit) or ``FAILED`` (any other exception)."""
+    ``KILLED`` (interrupt or exit) or ``FAILED`` (any other exception).
+
+    ``started`` (epoch seconds) dates the run back to when its work began (a training
+    recorded after it ran), so the UI's duration is the work's."""
     import mlflow
 
     tags = process_tags() | (start_run.pop("tags", None) or {})
-    run = mlflow.start_run(tags=tags, **start_run)
+    if started is not None:
+        parent = start_run.pop("parent_run_id", None)
+        tags |= {"mlflow.parentRunId": parent} if parent else {}
+        created = mlflow.MlflowClient().create_run(
+            start_run.pop("experiment_id"), start_time=int(started * 1000), tags=tags,
+            run_name=start_run.pop("run_name", None),
+        )  # fmt: skip
+        start_run |= {"run_id": created.info.run_id}
+        tags = {}
+    run = mlflow.start_run(tags=tags or None, **start_run)
     status, interrupt = "FINISHED", None
     try:
         yield run

@@ -114,9 +114,10 @@ def signature(spec: ModelSpec) -> Any:
     return ModelSignature(inputs=Schema(inputs), outputs=Schema(outputs))
 
 
-def log_pyfunc(model_folder: Path, spec: ModelSpec) -> str:
-    """Log the saved model folder as a pyfunc model of the active run; returns its URI."""
-    return log_deft_model("model", model_folder, signature(spec))
+def log_pyfunc(model_folder: Path, spec: ModelSpec, name: str = "model") -> str:
+    """Log the saved model folder as the pyfunc model ``name`` of the active run (the
+    registered name, so the UI's logged models tell apart); returns its URI."""
+    return log_deft_model("model", model_folder, signature(spec), name)
 
 
 def log_deft_model(kind: str, folder: Path, model_signature: Any, name: str = "model") -> str:
@@ -160,7 +161,7 @@ def download_deft_artifact(model_uri: str, kind: str, what: str) -> Path:
 
 def register(
     model_uri: str, name: str, rmse: float | None, run_id: str, score: str = RMSE_TAG,
-    lineage: dict[str, str] | None = None,
+    lineage: dict[str, str] | None = None, description: str | None = None,
 ) -> tuple[str, bool]:  # fmt: skip
     """Register a logged model; move ``champion`` to it when its ``score`` (lower is better;
     the test RMSE for dynamics models) beats the champion's.
@@ -168,7 +169,8 @@ def register(
     Call only after the model's artifacts are logged: a version is then never left pointing
     at missing files, even when the process dies right here.
 
-    ``lineage`` (tags: what the model came from) is recorded on the version.
+    ``lineage`` (tags: what the model came from) is recorded on the version;
+    ``description`` on the registered model, when it has none yet.
 
     Returns:
         The new version and whether it became the champion.
@@ -180,6 +182,8 @@ def register(
     tags = {"run_id": run_id} | ({score: repr(rmse)} if rmse is not None else {})
     tags |= lineage or {}
     version = mlflow.register_model(model_uri, name, tags=tags)
+    if description and not client.get_registered_model(name).description:
+        client.update_registered_model(name, description=description)
     if rmse is None:  # a diverged model is registered for inspection, never champion
         return str(version.version), False
     try:

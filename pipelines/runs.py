@@ -24,6 +24,7 @@ import pandas as pd
 from pipelines.figures import learning_curve_figure, prediction_figure, write_html
 from pipelines.liveness import tracked_run
 from pipelines.registry import log_pyfunc, register, registered_name
+from pipelines.tracking import log_dataset_input
 from pipelines.training import TrainingResult
 from sysid.evaluate import ExperimentPrediction
 from sysid.persistence import save_model
@@ -62,8 +63,10 @@ def record_training(
     experiment_id: str,
     *,
     parent_run_id: str | None = None,
+    store: Path | None = None,
 ) -> RecordedRun:
-    """Log one training result as a (nested) run and register its model."""
+    """Log one training result as a (nested) run, dated from when the training began, and
+    register its model (the dataset in ``store`` logged as the run's input)."""
     import mlflow
     from mlflow.entities import Metric
 
@@ -80,11 +83,14 @@ def record_training(
         parent_run_id=parent_run_id,
         nested=parent_run_id is not None,
         tags=identity | {"model": row.model},
+        started=result.started,
     ) as run:
         run_id = run.info.run_id
         options = {"options": json.dumps(spec.options, sort_keys=True)}  # what retraining reuses
         params = {k: str(v) for k, v in result.configuration.items()} | identity | options
-        mlflow.log_params(params)
+        mlflow.log_params(params | {"model": row.model})
+        if store is not None:
+            log_dataset_input(store, row.dataset, dataset_sha256, "training")
         now = int(time.time() * 1000)
         steps = [
             Metric(f"curve/{key}", float(value), now, step)
@@ -124,8 +130,14 @@ def record_training(
                        tmp / "learning_curve.html")  # fmt: skip
             mlflow.log_artifacts(str(tmp))
             model_folder = save_model(result.trained_model(), tmp / "model-files" / "model")
-            model_uri = log_pyfunc(model_folder, spec)
-        name = registered_name(row.dataset, row.model)
-        version, champion = register(model_uri, name, row.rmse, run_id)
+            name = registered_name(row.dataset, row.model)
+            model_uri = log_pyfunc(model_folder, spec, name)
+        description = (
+            f"{row.model} dynamics model of the dataset '{row.dataset}' (outputs "
+            f"{', '.join(spec.outputs)} from inputs {', '.join(spec.inputs)}): free simulation "
+            f"from the first {max(spec.history_u, spec.history_y)} measured outputs; the champion "
+            "alias follows the lowest test RMSE (tag rmse)."
+        )
+        version, champion = register(model_uri, name, row.rmse, run_id, description=description)
         mlflow.set_tags({"registered_model": name, "registered_version": version})
     return RecordedRun(run_id, name, version, champion)

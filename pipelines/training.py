@@ -67,6 +67,8 @@ class TrainingResult:
     """``(step, metrics)`` as the model's callback reported them."""
     predictions: list[ExperimentPrediction] | None = None
     """Test predictions in original units (``None``: diverged)."""
+    started: float | None = None
+    """When the job began, epoch seconds (the run is dated from it)."""
 
     def trained_model(self) -> TrainedModel:
         """The model rebuilt from :attr:`state`."""
@@ -94,6 +96,7 @@ def train_and_evaluate(
 def _train_and_evaluate(
     dataset: Dataset, model_name: str, seed: int, options: dict[str, Any] | None
 ) -> TrainingResult:
+    started = time.time()
     spec = ModelSpec.for_dataset(dataset, model_name, seed, options)
     protocol = dataset.protocol
     configuration = model_configuration(
@@ -127,4 +130,6 @@ def _train_and_evaluate(
         score.coverage95 if score else None,
         train_seconds, predict_seconds, iterations, speed, failure, model.fit_note, per_output,
     )  # fmt: skip
-    return TrainingResult(row, spec, configuration, model.state_tensors(), curve, predictions)
+    return TrainingResult(
+        row, spec, configuration, model.state_tensors(), curve, predictions, started
+    )

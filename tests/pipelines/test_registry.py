@@ -61,6 +61,20 @@ def test_runs_record_everything_and_champions_reload_in_a_fresh_process(
         assert runs[column].notna().all(), column
     assert runs["metrics.curve/loss"].notna().all()
     assert (runs["params.seed"] == "1").all() and runs["params.git_commit"].str.len().min() >= 7
+    assert sorted(runs["params.model"]) == sorted(models)  # a column the UI can compare by
+    duration = (runs["end_time"] - runs["start_time"]).dt.total_seconds()
+    assert (duration >= runs["metrics.train_seconds"]).all()  # dated from the training's start
+    client = mlflow.MlflowClient()
+    for run_id in runs["run_id"]:
+        (used,) = client.get_run(run_id).inputs.dataset_inputs
+        assert used.dataset.name == "synthetic3" and used.tags[0].value == "training"
+    registered = client.get_registered_model("synthetic3-gp-narx")
+    assert "dynamics model of the dataset 'synthetic3'" in registered.description
+    (logged,) = mlflow.search_logged_models(
+        experiment_ids=list(runs["experiment_id"].unique()),
+        filter_string="name = 'synthetic3-gp-narx'", output_format="list",
+    )  # fmt: skip
+    assert logged.source_run_id in set(runs["run_id"])
     prssm = runs[runs["tags.model"] == "prssm"].iloc[0]
     assert prssm["params.num_steps"] == "10" and prssm["params.kl_weight"] == "0.02"
     client = mlflow.MlflowClient()
