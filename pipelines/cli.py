@@ -66,6 +66,19 @@ def _split_list(text: str | None) -> list[str]:
     return [item.strip() for item in text.split(",") if item.strip()] if text else []
 
 
+def _history(text: str) -> tuple[int, int]:
+    """``"L"`` or ``"L_u,L_y"``."""
+    try:
+        values = [int(v) for v in _split_list(text)]
+    except ValueError:
+        values = []
+    if len(values) not in (1, 2) or min(values) < 1:
+        raise typer.BadParameter(
+            f"'{text}' is not L or L_u,L_y (positive integers)", param_hint="--history"
+        )
+    return (values[0], values[-1])
+
+
 def _csv_entry(
     path: Path,
     inputs: list[str],
@@ -74,7 +87,7 @@ def _csv_entry(
     units: list[str],
     time: str | None,
     test_fraction: float,
-    history: int,
+    history: tuple[int, int],
 ) -> dict[str, Any]:
     if not dt > 0:
         raise typer.BadParameter(f"must be positive seconds, got {dt}", param_hint="--dt")
@@ -82,8 +95,6 @@ def _csv_entry(
         raise typer.BadParameter(
             f"must be in [0, 1), got {test_fraction}", param_hint="--test-fraction"
         )
-    if history < 1:
-        raise typer.BadParameter(f"must be at least 1, got {history}", param_hint="--history")
     unit_of = {}
     for item in units:
         column, sep, unit = item.partition("=")
@@ -109,7 +120,7 @@ def _csv_entry(
         "channels": channels,
         "dt": dt,
         "split": {"test_fraction": test_fraction},
-        "history": {"u": history, "y": history},
+        "history": {"u": history[0], "y": history[1]},
         "description": f"{path.name} (deft ingest --csv)",
     }
     if time:
@@ -159,6 +170,10 @@ def ingest_command(
         str | None, typer.Option(help="--csv output columns, comma-separated.")
     ] = None,
     dt: Annotated[float | None, typer.Option(help="--csv sampling period in seconds.")] = None,
+    period_unknown: Annotated[
+        bool,
+        typer.Option(help="--csv: the source gives no period; t counts samples (dt = 1)."),
+    ] = False,
     units: Annotated[str | None, typer.Option(help="--csv units, e.g. 'volt=V,temp=degC'.")] = None,
     time: Annotated[
         str | None,
@@ -167,8 +182,12 @@ def ingest_command(
             "or 'time' that is no channel (none for headerless .dat tables)."
         ),
     ] = None,
-    test_fraction: Annotated[float, typer.Option(help="--csv: last fraction as test data.")] = 0.0,
-    history: Annotated[int, typer.Option(help="--csv NARX history L_u = L_y.")] = 2,
+    test_fraction: Annotated[
+        float, typer.Option(help="--csv: the last fraction becomes test data (0: none).")
+    ] = 0.3,
+    history: Annotated[
+        str, typer.Option(help="--csv NARX history: 'L' (L_u = L_y) or 'L_u,L_y'.")
+    ] = "2",
     name: Annotated[str | None, typer.Option(help="Dataset name for --bag or --csv.")] = None,
 ) -> None:
     """Ingest catalog datasets, a ROS bag or a CSV file into the Parquet store."""
@@ -182,20 +201,15 @@ def ingest_command(
             raise typer.BadParameter("--bag needs --mapping")
         entries = {name: {"bag": str(bag.absolute()), "mapping": str(mapping.absolute())}}
     elif csv is not None and name:
-        if dt is None or not outputs:
-            raise typer.BadParameter("--csv needs --outputs and --dt (and usually --inputs)")
-        entries = {
-            name: _csv_entry(
-                csv.absolute(),
-                _split_list(inputs),
-                _split_list(outputs),
-                dt,
-                _split_list(units),
-                time,
-                test_fraction,
-                history,
+        if (dt is None) == (not period_unknown) or not outputs:
+            raise typer.BadParameter(
+                "--csv needs --outputs and one of --dt or --period-unknown (and usually --inputs)"
             )
-        }
+        entry = _csv_entry(
+            csv.absolute(), _split_list(inputs), _split_list(outputs), dt or 1.0,
+            _split_list(units), time, test_fraction, _history(history),
+        )  # fmt: skip
+        entries = {name: entry | ({"period_known": False} if period_unknown else {})}
     else:
         try:
             known = load_catalog(catalog)

@@ -31,7 +31,8 @@ Callback = Callable[[int, dict[str, float]], None]
 @dataclass(frozen=True)
 class DdopgConfig:
     """Thesis Table 10 defaults (temperature, penalty, N_max); ``sigma`` is relative to half
-    each action range, and it and the Adam settings were chosen on cartpole seeds (docs/policies.md)."""
+    each action range, and it and the Adam settings were chosen on cartpole seeds
+    (docs/policies.md)."""
 
     temperature: float = 0.1
     penalty: float = 0.05

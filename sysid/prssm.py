@@ -147,7 +147,8 @@ class TransitionModel(PyroModule):
         """Latent trajectories, deterministic given the initial state, ``z`` and the noise.
 
         With the SE kernel one autograd function (:mod:`sysid.se_rollout`: a training step
-        in about half the time, docs/benchmarks.md, "Measured: speed"); otherwise :meth:`rollout_autograd`.
+        in about half the time, docs/benchmarks.md, "Measured: speed"); otherwise
+        :meth:`rollout_autograd`.
         Same arguments and result.
         """
         if not isinstance(self.kernel, SquaredExponential):

@@ -2,8 +2,11 @@
 
 Every reader returns 1-D float64 columns of equal length, looked up by a
 column reference: a variable or header name (``"p"``, ``"CO2"``), a column
-index of a headerless table (``0``), or a column of a 2-D MATLAB variable
-(``"sarcos_inv_test[21]"``).
+index of a headerless table (``0``, also given as the text ``"0"``), or one channel of a
+2-D MATLAB variable: ``"y[:,2]"`` its column 2, ``"y[2,:]"`` its row 2 (a variable stored
+channels by time), and ``"y[2]"`` the channel 2 along the longer axis (a column of a
+time-by-channels array, a row of a channels-by-time one, as recordings have more samples
+than channels).
 """
 
 from __future__ import annotations
@@ -25,7 +28,9 @@ if TYPE_CHECKING:  # pandas and scipy load when a file is read: `deft datasets l
 ColumnRef = str | int
 TABLE_SUFFIXES = (".dat", ".txt")
 SUFFIXES = (".mat", ".csv", ".parquet", *TABLE_SUFFIXES)
-_INDEXED = re.compile(r"^(?P<var>[^\[\]]+)\[(?P<index>\d+)\]$")
+_INDEXED = re.compile(
+    r"^(?P<var>[^\[\]]+)\[(?::,\s*(?P<column>\d+)|(?P<row>\d+)\s*,\s*:|(?P<index>\d+))\]$"
+)
 
 
 def sha256_file(path: str | Path) -> str:
@@ -46,15 +51,22 @@ def _numeric(values: Any, path: Path, ref: ColumnRef) -> np.ndarray:
 
 def _mat_column(variables: dict[str, Any], ref: ColumnRef, path: Path) -> np.ndarray:
     match = _INDEXED.match(str(ref))
-    name, index = (match["var"], int(match["index"])) if match else (str(ref), None)
+    name = match["var"] if match else str(ref)
     if name not in variables:
         known = ", ".join(sorted(k for k in variables if not k.startswith("__")))
         raise DataError(path, f"variable '{name}' not found (variables: {known})")
     array = _numeric(variables[name], path, ref)
-    if index is not None:
-        if array.ndim != 2 or index >= array.shape[1]:
-            raise DataError(path, f"variable '{name}' has shape {array.shape}; no column {index}")
-        return array[:, index]
+    if match:
+        if array.ndim != 2:
+            raise DataError(path, f"variable '{name}' has shape {array.shape}; not 2-D")
+        by_rows = match["row"] is not None or (
+            match["index"] is not None and array.shape[0] < array.shape[1]
+        )  # channels by time: the channels are rows
+        index = int(match["row"] or match["column"] or match["index"])
+        axis, what = (0, "row") if by_rows else (1, "column")
+        if index >= array.shape[axis]:
+            raise DataError(path, f"variable '{name}' has shape {array.shape}; no {what} {index}")
+        return array[index] if by_rows else array[:, index]
     if array.ndim == 2 and 1 in array.shape:
         return array.reshape(-1)
     if array.ndim != 1:
@@ -65,6 +77,8 @@ def _mat_column(variables: dict[str, Any], ref: ColumnRef, path: Path) -> np.nda
 
 
 def _table_column(frame: pd.DataFrame, ref: ColumnRef, path: Path) -> np.ndarray:
+    if isinstance(ref, str) and ref.isdigit() and ref not in frame.columns:
+        ref = int(ref)  # a headerless table's columns are positions (`--inputs 0` on the CLI)
     if isinstance(ref, int):
         if not 0 <= ref < frame.shape[1]:
             raise DataError(

@@ -14,6 +14,7 @@ import yaml
 from typer.testing import CliRunner
 
 from pipelines.cli import app
+from sysid.data.store import read_description
 from tests.conftest import RAW, REPO, snapshot
 from tests.sysid.data.test_bags import FLOAT, POINT, signals, write_bag, write_mapping
 
@@ -94,10 +95,32 @@ def test_csv_ingest_with_units_and_time(tmp_path: Path, store: Path) -> None:
 def test_parquet_file_ingests_like_a_csv(tmp_path: Path, store: Path) -> None:
     table = tmp_path / "rig.parquet"
     pd.DataFrame({"volt": [1.0, 2.0, 3.0], "temp": [20.0, 21.0, 22.5]}).to_parquet(table)
-    args = ["ingest", "--csv", str(table), "--inputs", "volt", "--outputs", "temp", "--dt", "1"]
+    args = ["ingest", "--csv", str(table), "--inputs", "volt", "--outputs", "temp", "--dt", "1",
+            "--test-fraction", "0"]  # fmt: skip
     result = runner.invoke(app, [*args, "--name", "pq", "--store", str(store)])
     assert result.exit_code == 0, result.output
     assert pd.read_parquet(store / "dataset=pq")["y.temp"].tolist() == [20.0, 21.0, 22.5]
+
+
+def test_headerless_table_by_position_unknown_period_and_two_histories(
+    tmp_path: Path, store: Path
+) -> None:
+    table = tmp_path / "rig.dat"
+    table.write_text("".join(f"{k % 3} {0.5 * k}\n" for k in range(20)))
+    args = ["ingest", "--csv", str(table), "--inputs", "0", "--outputs", "1", "--period-unknown",
+            "--history", "1,2", "--name", "dat", "--store", str(store)]  # fmt: skip
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    description = read_description(store, "dat")
+    assert description["protocol"] == {"history_u": 1, "history_y": 2}
+    assert description["info"]["period_known"] == "false"
+    frame = pd.read_parquet(store / "dataset=dat")
+    assert (frame["split"] == "test").sum() == 6  # the default test fraction, 0.3
+    train = frame[frame["split"] == "train"]
+    assert train["y.1"].tolist()[:3] == [0.0, 0.5, 1.0] and train["t"].tolist()[:2] == [0.0, 1.0]
+    for bad in (["--history", "0"], ["--history", "a,b"], ["--dt", "0.1"]):
+        refused = runner.invoke(app, [*args[:-2], *bad, "--store", str(store)])
+        assert refused.exit_code != 0
 
 
 def test_bag_ingest(tmp_path: Path, store: Path) -> None:
@@ -172,7 +195,7 @@ def test_bad_csv_exits_nonzero_naming_the_file_and_writes_nothing(
 ) -> None:
     before = snapshot(store)
     for args, file, problem in bad_csv_cases(tmp_path):
-        csv_args = ["--csv", *args, "--inputs", "a", "--dt", "0.1"]
+        csv_args = ["--csv", *args, "--inputs", "a", "--dt", "0.1", "--test-fraction", "0"]
         assert_refused(csv_args, file, problem, store, before)
 
 
