@@ -20,7 +20,7 @@ import pandas as pd
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 from prefect.task_runners import ThreadPoolTaskRunner
-from rich.progress import Progress
+from rich.progress import Progress, TimeElapsedColumn
 
 from pipelines.figures import prediction_figure, write_html
 from pipelines.liveness import mark_stale_runs
@@ -169,6 +169,16 @@ def comparison_html(summary: list[dict[str, Any]], metric: str = "rmse") -> str:
     )
 
 
+def _job_line(row: BenchmarkRow) -> str:
+    """What a finished job printed: its scores and its training time."""
+    scores = (
+        f"RMSE {row.rmse:.4g}, NLL {row.nll:.3g}, coverage {row.coverage95:.2f}"
+        if row.rmse is not None and row.nll is not None and row.coverage95 is not None
+        else f"diverged ({row.failure})"
+    )
+    return f"{scores}; trained in {row.train_seconds:.1f} s ({row.iterations} iterations)"
+
+
 def _write_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
@@ -232,14 +242,17 @@ def bench_sysid(
             for d, m, s in grid
             if (d.name, m, s) not in done
         }
-        with Progress(transient=True) as progress:
+        with Progress(*Progress.get_default_columns(), TimeElapsedColumn()) as progress:
             bar = progress.add_task("benchmark", total=len(grid))
-            for dataset, model, seed in grid:
+            for number, (dataset, model, seed) in enumerate(grid, start=1):
                 key = (dataset.name, model, seed)
+                job = f"job {number}/{len(grid)}: {dataset.name} / {model} / seed {seed}"
                 if key in done:
                     records.append(done[key])
+                    progress.console.print(f"{job}: done before (partial file)", highlight=False)
                     progress.update(bar, advance=1)
                     continue
+                progress.update(bar, description=f"{job}: training")
                 result = futures[key].result()
                 recorded = record_training(
                     result, digests[dataset.name], commit, experiment_id,
@@ -260,7 +273,8 @@ def bench_sysid(
                 }  # fmt: skip
                 bench.append(record)
                 records.append(record)
-                progress.update(bar, advance=1, description=f"{dataset.name} / {model} / {seed}")
+                progress.console.print(f"{job}: {_job_line(result.row)}", highlight=False)
+                progress.update(bar, advance=1)
         summary = summarize([BenchmarkRow(**r["row"]) for r in records])
         rows = [r["row"] | {k: v for k, v in r.items() if k != "row"} for r in records]
         result_json = {"rows": rows, "summary": summary, "config": config}

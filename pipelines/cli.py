@@ -41,9 +41,14 @@ def _options(
     debug: Annotated[
         bool, typer.Option("--debug", help="Show tracebacks and Prefect's run logs.")
     ] = False,
+    verbose: Annotated[
+        bool, typer.Option("--verbose", help="Show MLflow's registration messages.")
+    ] = False,
 ) -> None:
     if debug:
         os.environ["DEFT_DEBUG"] = "1"
+    if verbose:
+        os.environ["DEFT_VERBOSE"] = "1"
 
 
 def _fail(error: Exception) -> None:

@@ -30,6 +30,12 @@ def debugging() -> bool:
     return os.environ.get("DEFT_DEBUG", "") not in ("", "0", "false")
 
 
+def verbose() -> bool:
+    """``deft --verbose``, ``DEFT_VERBOSE=1`` or debugging: MLflow's own messages too (each
+    registration's "Created version ..." lines)."""
+    return debugging() or os.environ.get("DEFT_VERBOSE", "") not in ("", "0", "false")
+
+
 def apply_prefect_defaults() -> None:
     """Set Prefect's defaults for Deft unless the environment overrides them: run logs go
     to the Prefect API, not the terminal (unless debugging)."""

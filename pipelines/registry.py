@@ -13,6 +13,8 @@ one call. Output: ``mean.y.<name>`` and ``std.y.<name>`` per step in the dataset
 
 from __future__ import annotations
 
+import contextlib
+import io
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +24,7 @@ import numpy as np
 import pandas as pd
 from mlflow.pyfunc.model import PythonModel, PythonModelContext
 
+from pipelines.config import verbose
 from pipelines.predictors import ddopg_predictor, dynamics_predictor, policy_predictor
 from sysid.persistence import ModelSpec, TrainedModel, load_model
 
@@ -181,7 +184,10 @@ def register(
     client = mlflow.MlflowClient()
     tags = {"run_id": run_id} | ({score: repr(rmse)} if rmse is not None else {})
     tags |= lineage or {}
-    version = mlflow.register_model(model_uri, name, tags=tags)
+    # MLflow prints two lines per registration to stderr; the caller reports the version
+    quiet = contextlib.nullcontext() if verbose() else contextlib.redirect_stderr(io.StringIO())
+    with quiet:
+        version = mlflow.register_model(model_uri, name, tags=tags)
     if description and not client.get_registered_model(name).description:
         client.update_registered_model(name, description=description)
     if rmse is None:  # a diverged model is registered for inspection, never champion

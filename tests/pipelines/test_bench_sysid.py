@@ -214,25 +214,17 @@ def test_cli_runs_the_benchmark(tmp_path: Path) -> None:
     from pipelines.cli import app
 
     out = tmp_path / "b.json"
-    result = CliRunner().invoke(
-        app,
-        [
-            "bench",
-            "sysid",
-            "--datasets",
-            "furnace",
-            "--models",
-            "arx",
-            "--seeds",
-            "1",
-            "--json",
-            str(out),
-            "--store",
-            str(tmp_path / "store"),
-        ],
-    )
+    command = ["bench", "sysid", "--datasets", "furnace", "--models", "arx", "--seeds", "1",
+               "--json", str(out), "--store", str(tmp_path / "store")]  # fmt: skip
+    result = CliRunner().invoke(app, command)
     assert result.exit_code == 0, result.output
-    assert json.loads(out.read_text())["rows"][0]["dataset"] == "furnace"
+    row = json.loads(out.read_text())["rows"][0]
+    assert row["dataset"] == "furnace"
+    # a line per finished job; MLflow's registration messages only with --verbose
+    assert f"job 1/1: furnace / arx / seed 1: RMSE {row['rmse']:.4g}" in result.output
+    assert "Created version" not in result.output
+    verbose = CliRunner().invoke(app, ["--verbose", *command])
+    assert verbose.exit_code == 0 and "Created version" in verbose.output
     bad = CliRunner().invoke(app, ["bench", "sysid", "--models", "nope", "--json", str(out)])
     assert bad.exit_code == 2 and "unknown models" in bad.output
 
