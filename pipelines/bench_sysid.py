@@ -22,7 +22,7 @@ from prefect.cache_policies import NO_CACHE
 from prefect.task_runners import ThreadPoolTaskRunner
 from rich.progress import Progress, TimeElapsedColumn
 
-from pipelines.figures import prediction_figure, write_html
+from pipelines.figures import dataset_units, prediction_figure, write_html
 from pipelines.liveness import mark_stale_runs
 from pipelines.partial import resumable_run
 from pipelines.preflight import require_test_data
@@ -257,6 +257,7 @@ def bench_sysid(
                 recorded = record_training(
                     result, digests[dataset.name], commit, experiment_id,
                     parent_run_id=parent.info.run_id, store=Path(store),
+                    figure_units=dataset_units(dataset),
                 )  # fmt: skip
                 if seed == seeds[0] and result.predictions is not None:
                     title = (
@@ -264,7 +265,9 @@ def bench_sysid(
                         f"RMSE {result.row.rmse:.4g}"
                     )
                     outputs = [c.column for c in dataset.outputs]
-                    figure = prediction_figure(title, result.predictions, outputs)
+                    figure = prediction_figure(
+                        title, result.predictions, outputs, **dataset_units(dataset)
+                    )
                     write_html(figure, figure_dir / f"{dataset.name}-{model}.html")
                 record = {
                     "row": asdict(result.row), "run_id": recorded.run_id,

@@ -708,8 +708,8 @@ def models_verify(
             f"{'ok' if ok else 'MISMATCH'} {name} v{check.version}: logged RMSE "
             f"{check.logged_rmse:.10g}, reloaded {check.reproduced_rmse:.10g} "
             f"(relative difference {check.relative_error:.1e})",
-            highlight=False,
-        )
+            highlight=False, soft_wrap=True,  # one line each: the demo's report lists them
+        )  # fmt: skip
     if failed:
         raise typer.Exit(1)
 
@@ -849,9 +849,19 @@ def demo(
         f"{ddopg['env_steps']} steps, registered {ddopg['registered']}",
         highlight=False, soft_wrap=True,
     )  # fmt: skip
+    from datetime import UTC, datetime
+
+    from pipelines.tracking import git_commit, redacted, tracking_uri
+    from sysid.data import stored_sha256
+
+    lineage = {
+        "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"), "git_commit": git_commit(),
+        "tracking_uri": redacted(tracking_uri()), "store": store.absolute(),
+        "datasets": {name: stored_sha256(store, name) for name in DEMO_DATASETS},
+    }  # fmt: skip
     report = write_report(
-        out / "report.html", result, out / "demo-figures", champions(), checks, policy,
-        out / "demo-policy-figures",
+        out / "report.html", result, out / "demo-figures", champions(), checks, lineage,
+        policy, out / "demo-policy-figures",
     )  # fmt: skip
     console.print(f"report: {report.absolute()}", soft_wrap=True, highlight=False)
 

@@ -4,48 +4,67 @@ from __future__ import annotations
 
 import functools
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 import plotly.graph_objects as go
 import plotly.offline
 from plotly.subplots import make_subplots
 
+from sysid.data import Dataset
 from sysid.evaluate import ExperimentPrediction
 
 
 def prediction_figure(
-    title: str, predictions: list[ExperimentPrediction], outputs: list[str]
+    title: str,
+    predictions: list[ExperimentPrediction],
+    outputs: list[str],
+    units: list[str] | None = None,
+    time_unit: str = "s",
 ) -> go.Figure:
-    """Measured test outputs with the free-simulation mean +/- 2 std, one row per output."""
+    """Measured test outputs with the free-simulation mean +/- 2 std, one row per output
+    (its axis titled with ``units``), time in ``time_unit``."""
     figure = make_subplots(rows=len(outputs), cols=1, shared_xaxes=True, subplot_titles=outputs)
     for p in predictions:
         for k in range(len(outputs)):
             row = k + 1
             upper = p.mean[:, k] + 2 * p.std[:, k]
             lower = p.mean[:, k] - 2 * p.std[:, k]
-            band = dict(mode="lines", line={"width": 0}, showlegend=False, hoverinfo="skip")
-            figure.add_trace(go.Scatter(x=p.t, y=upper, **band), row=row, col=1)
+            band = dict(mode="lines", line={"width": 0}, hoverinfo="skip")
+            figure.add_trace(go.Scatter(x=p.t, y=upper, showlegend=False, **band), row=row, col=1)
             figure.add_trace(
                 go.Scatter(
-                    x=p.t, y=lower, fill="tonexty", fillcolor="rgba(31,119,180,0.2)", **band
+                    x=p.t, y=lower, fill="tonexty", fillcolor="rgba(31,119,180,0.2)",
+                    name=f"{p.experiment} mean +/- 2 std", showlegend=k == 0, **band,
+                ),
+                row=row,
+                col=1,
+            )  # fmt: skip
+            figure.add_trace(
+                go.Scatter(
+                    x=p.t,
+                    y=p.mean[:, k],
+                    name=f"{p.experiment} mean",
+                    line={"color": "#1f77b4"},
+                    showlegend=k == 0,
                 ),
                 row=row,
                 col=1,
             )
             figure.add_trace(
                 go.Scatter(
-                    x=p.t, y=p.mean[:, k], name=f"{p.experiment} mean", line={"color": "#1f77b4"}
+                    x=p.t,
+                    y=p.y[:, k],
+                    name=f"{p.experiment} measured",
+                    line={"color": "black"},
+                    showlegend=k == 0,
                 ),
                 row=row,
                 col=1,
             )
-            figure.add_trace(
-                go.Scatter(
-                    x=p.t, y=p.y[:, k], name=f"{p.experiment} measured", line={"color": "black"}
-                ),
-                row=row,
-                col=1,
-            )
+    for k, unit in enumerate(units or []):
+        figure.update_yaxes(title_text=unit, row=k + 1, col=1)
+    figure.update_xaxes(title_text=f"time ({time_unit})", row=len(outputs), col=1)
     figure.update_layout(title=title, height=300 * len(outputs), template="plotly_white")
     return figure
 
@@ -71,6 +90,12 @@ def figure_html(figure: go.Figure) -> str:
     # (neither bundle contains "</script", which would end the element early)
     script = f'<script type="text/javascript">{_plotly_js(basic)}</script>'
     return page.replace("</head>", script + "</head>", 1)
+
+
+def dataset_units(dataset: Dataset) -> dict[str, Any]:
+    """:func:`prediction_figure`'s ``units`` and ``time_unit`` of a dataset's outputs."""
+    known = dataset.info.get("period_known", "true") != "false"
+    return {"units": [c.unit for c in dataset.outputs], "time_unit": "s" if known else "samples"}
 
 
 def write_html(figure: go.Figure, path: Path) -> Path:

@@ -1,4 +1,6 @@
-"""The main job's report: the comparison table, the registry's champions and the figures."""
+"""The main job's report, a page a lab would send round: a summary, the scores (RMSE, NLL,
+coverage, best per dataset in bold), the figures with units, the policy stage, then the
+lineage (date, commit, tracking store, dataset digests, runs and model versions)."""
 
 from __future__ import annotations
 
@@ -6,7 +8,20 @@ import html
 from pathlib import Path
 from typing import Any
 
-from pipelines.bench_sysid import comparison_html
+STYLE = """
+body { font-family: system-ui, -apple-system, "Segoe UI", Roboto, sans-serif; max-width: 1100px;
+       margin: 2em auto; padding: 0 1em; color: #222; line-height: 1.45; }
+h1 { border-bottom: 2px solid #1f77b4; padding-bottom: .2em; }
+h2 { margin-top: 1.8em; }
+table { border-collapse: collapse; margin: .8em 0; font-size: .93em; }
+th, td { border: 1px solid #ccc; padding: .3em .65em; text-align: left; }
+th { background: #f0f4f8; }
+tr:nth-child(even) td { background: #fafafa; }
+td.num { text-align: right; font-variant-numeric: tabular-nums; }
+.meta { color: #555; font-size: .92em; }
+code { font-size: .92em; }
+iframe { border: 0; width: 100%; overflow: hidden; }
+"""
 
 
 def write_report(
@@ -15,6 +30,7 @@ def write_report(
     figure_dir: Path,
     champions: list[tuple[str, str, float]],
     checks: list[str],
+    lineage: dict[str, Any],
     policy: dict[str, Any] | None = None,
     policy_figure_dir: Path | None = None,
 ) -> Path:
@@ -26,25 +42,30 @@ def write_report(
         figure_dir: folder of the per (dataset, model) prediction figures.
         champions: ``(registered model, version, RMSE)``.
         checks: lines on champions reloaded in a fresh process.
+        lineage: ``date``, ``git_commit``, ``tracking_uri`` (redacted), ``store`` and
+            ``datasets`` (name -> sha256 of the stored data).
         policy: the policy stage's outcome (:func:`pipelines.demo.run_policy_stage`).
         policy_figure_dir: folder of that stage's figures.
     """
-    table = comparison_html(benchmark["summary"])
-    body = table[table.index("<h2>") : table.index("</body>")]
-    rows = "".join(
-        f"<tr><td>{html.escape(n)}</td><td>{v}</td><td>{r:.4g}</td></tr>" for n, v, r in champions
+    e = html.escape
+    rows = benchmark["rows"]
+    meta = (
+        f"{e(lineage['date'])} &middot; commit <code>{e(lineage['git_commit'][:12])}</code>"
+        f" &middot; tracking store <code>{e(lineage['tracking_uri'])}</code>"
     )
-    figures = _frames(figure_dir, 340)
-    checked = "".join(f"<li>{html.escape(line)}</li>" for line in checks)
-    config = html.escape(str(benchmark["config"]))
     page = (
-        "<html><head><meta charset='utf-8'><title>Deft report</title></head><body>"
-        f"<h1>Deft: dynamics models</h1><p>Configuration: {config}</p>{body}"
-        "<h2>Champions in the MLflow registry</h2><table><tr><th>model</th><th>version</th>"
-        f"<th>test RMSE</th></tr>{rows}</table>"
-        f"<h2>Champions reloaded in a fresh process</h2><ul>{checked}</ul>"
-        f"<h2>Free simulations on the test data (mean +/- 2 std)</h2>{figures}"
+        "<!doctype html><html><head><meta charset='utf-8'><title>Deft report</title>"
+        f"<style>{STYLE}</style></head><body><h1>Deft report</h1><p class='meta'>{meta}</p>"
+        f"<h2>Summary</h2><ul>{_summary(rows, checks, policy)}</ul>"
+        f"<h2>Dynamics models on the test data</h2>{_scores_table(rows)}"
+        "<p class='meta'>Free simulation of the test split from its first measured outputs, "
+        "original units; RMSE pooled over outputs, NLL the Gaussian negative log predictive "
+        "density per sample, coverage the share of test samples inside the 95 % interval. "
+        "Bold: the best per dataset. One seed and the demo's small budget "
+        f"({e(_options(benchmark['config']))}), not the benchmark's.</p>"
+        f"<h2>Free simulations (measured, mean and +/- 2 std)</h2>{_frames(figure_dir, 340)}"
         f"{policy_section(policy, policy_figure_dir) if policy and policy_figure_dir else ''}"
+        f"<h2>Lineage</h2>{_lineage(lineage, rows, champions, checks)}"
         "</body></html>"
     )
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -54,10 +75,109 @@ def write_report(
     return path
 
 
+def _best(rows: list[dict[str, Any]], key: str, dataset: str, lower: bool = True) -> float | None:
+    values = [r[key] for r in rows if r["dataset"] == dataset and r[key] is not None]
+    if not values:
+        return None
+    return float(min(values) if lower else max(values))
+
+
+def _summary(rows: list[dict[str, Any]], checks: list[str], policy: dict[str, Any] | None) -> str:
+    e = html.escape
+    items = []
+    for dataset in dict.fromkeys(r["dataset"] for r in rows):
+        scored = [r for r in rows if r["dataset"] == dataset and r["rmse"] is not None]
+        best = min(scored, key=lambda r: r["rmse"]) if scored else None
+        if best is not None:
+            items.append(
+                f"<b>{e(dataset)}</b>: lowest test RMSE {best['rmse']:.4g} by "
+                f"{e(best['model'])} ({len(scored)} of "
+                f"{sum(r['dataset'] == dataset for r in rows)} models scored)"
+            )
+    ok = sum(line.startswith("ok ") for line in checks)
+    items.append(f"{ok} of {len(checks)} champions reproduce their logged RMSE when reloaded "
+                 "from the registry in a fresh process")  # fmt: skip
+    if policy:
+        tuned, ddopg = policy["tuned"], policy["ddopg"]
+        verdict = "balanced" if tuned["success"] else "did not balance"
+        items.append(f"PILCO-PID {verdict} the cart-pole after {tuned['iterations']} "
+                     "iteration(s) from a registered model")  # fmt: skip
+        items.append(f"DD-OPG on {e(ddopg['env'])}: final return {ddopg['final_return']:.1f} "
+                     f"after {ddopg['env_steps']} environment steps")  # fmt: skip
+    return "".join(f"<li>{item}</li>" for item in items)
+
+
+def _scores_table(rows: list[dict[str, Any]]) -> str:
+    e = html.escape
+    head = ("<tr><th>dataset</th><th>model</th><th>RMSE</th><th>NLL</th><th>coverage95</th>"
+            "<th>train s</th><th>registered version</th></tr>")  # fmt: skip
+    body = []
+    for r in rows:
+        cells = []
+        for key, lower in (("rmse", True), ("nll", True)):
+            value = r[key]
+            text = "diverged" if value is None else f"{value:.4g}"
+            if value is not None and value == _best(rows, key, r["dataset"], lower):
+                text = f"<b>{text}</b>"
+            cells.append(f"<td class='num'>{text}</td>")
+        coverage = "" if r["coverage95"] is None else f"{r['coverage95']:.2f}"
+        cells.append(f"<td class='num'>{coverage}</td>")
+        cells.append(f"<td class='num'>{r['train_seconds']:.1f}</td>")
+        version = f"{e(r['registered_model'])} v{e(str(r['registered_version']))}"
+        body.append(f"<tr><td>{e(r['dataset'])}</td><td>{e(r['model'])}</td>{''.join(cells)}"
+                    f"<td>{version}</td></tr>")  # fmt: skip
+    return f"<table>{head}{''.join(body)}</table>"
+
+
+def _options(config: dict[str, Any]) -> str:
+    options = config.get("options") or {}
+    return (
+        "; ".join(
+            f"{model}: " + ", ".join(f"{k}={v}" for k, v in values.items())
+            for model, values in options.items()
+        )
+        or "defaults"
+    )
+
+
+def _lineage(
+    lineage: dict[str, Any], rows: list[dict[str, Any]], champions: list[tuple[str, str, float]],
+    checks: list[str],
+) -> str:  # fmt: skip
+    e = html.escape
+    datasets = "".join(
+        f"<tr><td>{e(name)}</td><td><code>{e(sha)}</code></td></tr>"
+        for name, sha in lineage["datasets"].items()
+    )
+    runs = "".join(
+        f"<tr><td>{e(r['dataset'])}</td><td>{e(r['model'])}</td><td>{r['seed']}</td>"
+        f"<td><code>{e(r['run_id'])}</code></td><td>{e(r['registered_model'])} "
+        f"v{e(str(r['registered_version']))}</td></tr>"
+        for r in rows
+    )
+    champion_rows = "".join(
+        f"<tr><td>{e(n)}</td><td>v{e(v)}</td><td class='num'>{r:.4g}</td></tr>"
+        for n, v, r in champions
+    )
+    checked = "".join(f"<li><code>{e(line)}</code></li>" for line in checks)
+    return (
+        f"<p>Parquet store <code>{e(str(lineage['store']))}</code>; the datasets as stored "
+        "(sha256 of their Parquet content):</p>"
+        f"<table><tr><th>dataset</th><th>sha256</th></tr>{datasets}</table>"
+        "<p>MLflow runs (experiment <code>deft-sysid</code>) and the model versions they "
+        "registered:</p><table><tr><th>dataset</th><th>model</th><th>seed</th><th>run id</th>"
+        f"<th>registered</th></tr>{runs}</table>"
+        "<p>Champions in the registry (lowest test RMSE of every version so far):</p>"
+        f"<table><tr><th>model</th><th>version</th><th>test RMSE</th></tr>{champion_rows}</table>"
+        f"<p>Champions reloaded in a fresh process:</p><ul>{checked}</ul>"
+    )
+
+
 def _frames(folder: Path, height: int) -> str:
+    """Each figure of ``folder`` in a frame tall enough for it (no scrollbar of its own)."""
     return "".join(
         f'<h3>{html.escape(f.stem)}</h3><iframe src="{folder.name}/{f.name}" '
-        f'width="100%" height="{height}" style="border:0"></iframe>'
+        f'height="{height + 30}" scrolling="no"></iframe>'
         for f in sorted(folder.glob("*.html"))
     )
 

@@ -18,6 +18,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 
@@ -64,6 +65,7 @@ def record_training(
     *,
     parent_run_id: str | None = None,
     store: Path | None = None,
+    figure_units: dict[str, Any] | None = None,
 ) -> RecordedRun:
     """Log one training result as a (nested) run, dated from when the training began, and
     register its model (the dataset in ``store`` logged as the run's input)."""
@@ -120,6 +122,7 @@ def record_training(
                     f"{title} free simulation, RMSE {row.rmse:.4g}",
                     result.predictions,
                     spec.outputs,
+                    **(figure_units or {}),
                 )
                 write_html(figure, tmp / "prediction.html")
                 frame = predictions_frame(result.predictions, spec.outputs)
