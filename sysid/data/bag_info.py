@@ -19,8 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from sysid.data.bags import _FieldError, open_bag, resolve_field
-from sysid.data.errors import DataError
+from sysid.data.bags import _FieldError, opened_bag, resolve_field
 
 _PLAIN_KEY = re.compile(r"^[\w/-]+$")  # a value that a [key=value] selector can hold
 
@@ -118,8 +117,7 @@ def bag_info(bag: str | Path, scan: int = 1000, samples: int = 3) -> list[TopicI
         DataError: the bag is missing, empty, truncated or corrupt.
     """
     bag = Path(bag)
-    reader = open_bag(bag)
-    try:
+    with opened_bag(bag) as reader:
         connections = sorted(reader.connections, key=lambda c: c.topic)
         log_times: dict[str, list[int]] = {c.topic: [] for c in connections}
         messages: dict[str, list[Any]] = {c.topic: [] for c in connections}
@@ -127,14 +125,6 @@ def bag_info(bag: str | Path, scan: int = 1000, samples: int = 3) -> list[TopicI
             log_times[connection.topic].append(log_time)
             if len(messages[connection.topic]) < scan:
                 messages[connection.topic].append(reader.deserialize(raw, connection.msgtype))
-    except DataError:
-        raise
-    except Exception as error:
-        raise DataError(
-            bag, f"cannot read messages (truncated or corrupt bag?): {error}"
-        ) from error
-    finally:
-        reader.close()
     topics = []
     for connection in connections:
         times, read = log_times[connection.topic], messages[connection.topic]

@@ -35,6 +35,8 @@ from __future__ import annotations
 
 import hashlib
 import re
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -256,6 +258,27 @@ def open_bag(bag: Path) -> Any:
     return reader
 
 
+@contextmanager
+def opened_bag(bag: Path) -> Iterator[Any]:
+    """:func:`open_bag` for a ``with`` block that reads it: an error while reading becomes a
+    :class:`DataError` naming the bag, and the bag is closed.
+
+    Raises:
+        DataError: the bag is missing, empty, truncated or corrupt.
+    """
+    reader = open_bag(bag)
+    try:
+        yield reader
+    except DataError:
+        raise
+    except Exception as error:  # rosbags raises many types for damaged chunks
+        raise DataError(
+            bag, f"cannot read messages (truncated or corrupt bag?): {error}"
+        ) from error
+    finally:
+        reader.close()
+
+
 def read_channels(
     bag: Path, mapping: BagMapping, mapping_path: Path
 ) -> tuple[list[NDArray[np.int64]], list[NDArray[np.float64]], int]:
@@ -267,8 +290,7 @@ def read_channels(
     """
     times: list[list[int]] = [[] for _ in mapping.channels]
     values: list[list[float]] = [[] for _ in mapping.channels]
-    reader = open_bag(bag)
-    try:
+    with opened_bag(bag) as reader:
         available = {c.topic: c.msgtype for c in reader.connections}
         for source in mapping.channels:
             if source.topic not in available:
@@ -303,14 +325,6 @@ def read_channels(
                     continue
                 times[k].append(int(stamp))
                 values[k].append(value)
-    except DataError:
-        raise
-    except Exception as error:
-        raise DataError(
-            bag, f"cannot read messages (truncated or corrupt bag?): {error}"
-        ) from error
-    finally:
-        reader.close()
     for k, source in enumerate(mapping.channels):
         if not times[k]:
             raise DataError(
