@@ -24,6 +24,7 @@ from prefect.cache_policies import NO_CACHE
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from pipelines.figures import figure_html, write_html
+from pipelines.files import write_text
 from pipelines.liveness import mark_stale_runs, tracked_run
 from pipelines.partial import resumable_run
 from pipelines.tracking import git_commit, use_tracking_store
@@ -328,12 +329,8 @@ def bench_ddopg(
         figures = {f"{e}.html": curve_figure(e, records, steps) for e in envs}
         for name, figure in figures.items():
             write_html(figure, figure_dir / name)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        for path, text in ((out, json.dumps(result, indent=2)), (out.with_suffix(".md"),
-                           markdown_table(summary))):  # fmt: skip
-            tmp = path.with_name(path.name + ".tmp")
-            tmp.write_text(text)
-            tmp.replace(path)
+        write_text(out, json.dumps(result, indent=2))
+        write_text(out.with_suffix(".md"), markdown_table(summary))
         mlflow.log_artifact(str(out))
         mlflow.log_artifact(str(out.with_suffix(".md")))
         for name, figure in figures.items():

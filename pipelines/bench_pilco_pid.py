@@ -21,6 +21,7 @@ from prefect.cache_policies import NO_CACHE
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from pipelines.figures import figure_html, write_html
+from pipelines.files import write_text
 from pipelines.liveness import mark_stale_runs, tracked_run
 from pipelines.partial import resumable_run
 from pipelines.policy_registry import dynamics_layout, register_iteration
@@ -416,12 +417,12 @@ def bench_pilco_pid(
             figures["prediction.html"] = band_figure(pilco[0], outputs)
         for name, figure in figures.items():
             write_html(figure, figure_dir / name)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(out.name + ".tmp")
-        tmp.write_text(json.dumps(result, indent=2))
-        tmp.replace(out)
+        write_text(out, json.dumps(result, indent=2))
         mlflow.log_artifact(str(out))
-        for name, figure in figures.items():  # plotly.js from its CDN inside MLflow's viewer
+        for (
+            name,
+            figure,
+        ) in figures.items():  # self-contained: they render offline in MLflow's viewer
             mlflow.log_text(figure_html(figure), f"figures/{name}")
     return result
 

@@ -44,6 +44,7 @@ from rich.progress import Progress
 from rich.table import Table
 
 from pipelines.figures import write_html
+from pipelines.files import write_text
 from pipelines.liveness import mark_stale_runs, tracked_run
 from pipelines.tracking import git_commit, use_tracking_store
 from sysid.data import read_dataset
@@ -359,10 +360,7 @@ def bench_speed(names: list[str], repeats: int, store: Path, out_json: Path) -> 
             {f"{r['name']}/threads{r['threads']}/seconds_per_1000": r["seconds_per_1000"]
              for r in result["rows"]}
         )  # fmt: skip
-        out_json.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out_json.with_name(out_json.name + ".tmp")
-        tmp.write_text(json.dumps(result, indent=2))
-        tmp.replace(out_json)
+        write_text(out_json, json.dumps(result, indent=2))
         html = write_html(speed_figure(result["rows"]), out_json.with_suffix(".html"))
         for path in (out_json, html):
             mlflow.log_artifact(str(path))

@@ -23,6 +23,7 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from rich.progress import Progress, TimeElapsedColumn
 
 from pipelines.figures import dataset_units, prediction_figure, write_html
+from pipelines.files import write_text
 from pipelines.liveness import mark_stale_runs
 from pipelines.partial import resumable_run
 from pipelines.preflight import require_test_data
@@ -179,12 +180,6 @@ def _job_line(row: BenchmarkRow) -> str:
     return f"{scores}; trained in {row.train_seconds:.1f} s ({row.iterations} iterations)"
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-
-
 # one job at a time unless a caller picks another runner: torch's thread count is global
 @flow(name="bench-sysid", task_runner=ThreadPoolTaskRunner(max_workers=1))
 def bench_sysid(
@@ -282,9 +277,9 @@ def bench_sysid(
         rows = [r["row"] | {k: v for k, v in r.items() if k != "row"} for r in records]
         result_json = {"rows": rows, "summary": summary, "config": config}
         out.parent.mkdir(parents=True, exist_ok=True)
-        _write_atomic(out, json.dumps(result_json, indent=2))
-        _write_atomic(out.with_suffix(".md"), benchmark_markdown(summary))
-        _write_atomic(out.with_suffix(".html"), comparison_html(summary))
+        write_text(out, json.dumps(result_json, indent=2))
+        write_text(out.with_suffix(".md"), benchmark_markdown(summary))
+        write_text(out.with_suffix(".html"), comparison_html(summary))
         for path in (out, out.with_suffix(".md"), out.with_suffix(".html")):
             mlflow.log_artifact(str(path))
         mean_rmse = [s["rmse_mean"] for s in summary if s["rmse_mean"] is not None]

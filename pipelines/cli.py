@@ -275,6 +275,7 @@ def bag_info(
     import dataclasses
     import json
 
+    from pipelines.files import write_text
     from pipelines.tables import bag_topic_table
     from sysid.data.bag_info import bag_info as read_info
 
@@ -287,9 +288,7 @@ def bag_info(
     for topic in topics:
         console.print(bag_topic_table(topic))
     if json_out is not None:
-        tmp = json_out.with_name(json_out.name + ".tmp")
-        tmp.write_text(json.dumps([dataclasses.asdict(t) for t in topics], indent=2))
-        tmp.replace(json_out)
+        write_text(json_out, json.dumps([dataclasses.asdict(t) for t in topics], indent=2))
         console.print(f"wrote {json_out}", highlight=False)
 
 

@@ -11,6 +11,7 @@ import plotly.graph_objects as go
 import plotly.offline
 from plotly.subplots import make_subplots
 
+from pipelines.files import write_text
 from sysid.data import Dataset
 from sysid.evaluate import ExperimentPrediction
 
@@ -100,11 +101,7 @@ def dataset_units(dataset: Dataset) -> dict[str, Any]:
 
 def write_html(figure: go.Figure, path: Path) -> Path:
     """Write :func:`figure_html` to ``path`` (through a temporary file)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".html.tmp")
-    tmp.write_text(figure_html(figure), encoding="utf-8")
-    tmp.replace(path)
-    return path
+    return write_text(path, figure_html(figure))
 
 
 def learning_curve_figure(title: str, curve: pd.DataFrame) -> go.Figure:

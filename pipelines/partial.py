@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from pipelines.files import write_text
 from pipelines.liveness import tracked_run
 from sysid.data import DataError
 
@@ -103,13 +104,7 @@ class PartialRows:
         self.path = path
         header = {"format": FORMAT, "config": config, "parent_run_id": parent_run_id}
         lines = [json.dumps(header)] + [json.dumps(r) for r in records or []]
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        with tmp.open("w") as file:
-            file.write("\n".join(lines) + "\n")
-            file.flush()
-            os.fsync(file.fileno())
-        tmp.replace(path)
+        write_text(path, "\n".join(lines) + "\n", sync=True)
 
     def append(self, record: dict[str, Any]) -> None:
         """Add one finished row, on disk when this returns."""

@@ -35,6 +35,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from pipelines.files import write_text
+
 IDLE_SECONDS = 600.0
 POLL_SECONDS = 0.2
 START_LIMIT_SECONDS = 900.0  # 20-30 s idle here; minutes on a machine that is very busy
@@ -87,10 +89,7 @@ def read_state() -> ServerState | None:
 
 
 def _write_state(state: ServerState) -> None:
-    target = _path("server.json")
-    tmp = target.with_name(f"{target.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(asdict(state)))
-    tmp.replace(target)
+    write_text(_path("server.json"), json.dumps(asdict(state)))
 
 
 def _alive(state: ServerState) -> bool:

@@ -8,6 +8,8 @@ import html
 from pathlib import Path
 from typing import Any
 
+from pipelines.files import write_text
+
 STYLE = """
 body { font-family: system-ui, -apple-system, "Segoe UI", Roboto, sans-serif; max-width: 1100px;
        margin: 2em auto; padding: 0 1em; color: #222; line-height: 1.45; }
@@ -68,11 +70,7 @@ def write_report(
         f"<h2>Lineage</h2>{_lineage(lineage, rows, champions, checks)}"
         "</body></html>"
     )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(page)
-    tmp.replace(path)
-    return path
+    return write_text(path, page)
 
 
 def _best(rows: list[dict[str, Any]], key: str, dataset: str, lower: bool = True) -> float | None:
