@@ -144,7 +144,10 @@ def test_a_killed_benchmark_keeps_its_rows_and_resume_finishes_the_rest(
     kept = {k: v for k, v in rows[0].items() if k in finished[0]["row"]}
     assert kept == finished[0]["row"]  # the same row, timings included: not trained again
     assert rows[0]["run_id"] == finished[0]["run_id"]
-    assert [len(_runs(f"furnace-arx-seed{s}")) for s in (1, 2, 3)] == [1, 1, 1]
+    # one finished run per row; the killed process may have opened the next row's run just
+    # before it died, and that one never finished
+    assert [len(_runs(f"furnace-arx-seed{s}", "FINISHED")) for s in (1, 2, 3)] == [1, 1, 1]
+    assert len(_runs("furnace-arx-seed1")) == 1
     versions = mlflow.MlflowClient().search_model_versions("name = 'furnace-arx'")
     assert sorted(str(v.version) for v in versions) == ["1", "2", "3"]  # each row once
     assert [r["registered_version"] for r in rows] == ["1", "2", "3"]

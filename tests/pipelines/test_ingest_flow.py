@@ -99,7 +99,8 @@ def rows(count: int, start: float = 0.0) -> str:
 def csv_ingest(tmp_path: Path, store: Path, text: str, *options: str) -> Result:
     path = tmp_path / "rig.csv"
     path.write_text(text)
-    args = ["ingest", "--csv", str(path), "--inputs", "volt", "--outputs", "temp", "--dt", "0.5"]
+    args = ["ingest", "--csv", str(path), "--inputs", "volt", "--outputs", "temp", "--dt", "0.5",
+            "--test-fraction", "0"]  # fmt: skip  # (the options may give another)
     return runner.invoke(app, [*args, *options, "--name", "rig", "--store", str(store)])
 
 
