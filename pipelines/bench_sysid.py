@@ -271,7 +271,9 @@ def bench_sysid(
                 }  # fmt: skip
                 bench.append(record)
                 records.append(record)
-                progress.console.print(f"{job}: {_job_line(result.row)}", highlight=False)
+                progress.console.print(
+                    f"{job}: {_job_line(result.row)}", highlight=False, soft_wrap=True
+                )
                 progress.update(bar, advance=1)
         summary = summarize([BenchmarkRow(**r["row"]) for r in records])
         rows = [r["row"] | {k: v for k, v in r.items() if k != "row"} for r in records]
