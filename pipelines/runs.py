@@ -1,14 +1,17 @@
 """What every training run records in MLflow, with the same names for every model family.
 
-- params: every constructor argument, ``dataset``, ``dataset_sha256``, ``seed``,
+- params: ``model``, every constructor argument, ``dataset``, ``dataset_sha256``, ``seed``,
   ``git_commit`` (also as tags, with ``model``), ``options`` (JSON: the arguments that
-  replaced the benchmark configuration);
+  replaced the benchmark configuration); the stored dataset as the run's input; the run
+  dated from the training's start;
 - step metrics: the model's callback metrics as ``curve/<name>`` (``curve/loss`` for all);
-- metrics: ``rmse``, ``nll``, ``coverage95`` (test data, original units),
+- metrics: ``rmse``, ``nll``, ``coverage95`` (test data, original units; per output
+  ``rmse/<output>``, ``nrmse/<output>``, ...),
   ``train_seconds``, ``predict_seconds``, ``iterations``; a diverged free simulation has
   none and a ``failure`` tag instead;
 - artifacts: ``prediction.html`` (plotly), ``predictions.parquet``,
-  ``learning_curve.parquet`` and ``learning_curve.html``, the pyfunc ``model``.
+  ``learning_curve.parquet`` and ``learning_curve.html`` (self-contained), the pyfunc
+  model named ``<dataset>-<model>``.
 """
 
 from __future__ import annotations
