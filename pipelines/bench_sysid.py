@@ -67,6 +67,11 @@ def summarize(rows: list[BenchmarkRow]) -> list[dict[str, Any]]:
     return summary
 
 
+def mean_std(scores: dict[str, Any], metric: str) -> str:
+    """``mean (std)`` of ``metric`` from a summary's ``<metric>_mean`` and ``<metric>_std``."""
+    return f"{scores[f'{metric}_mean']:.3f} ({scores[f'{metric}_std']:.3f})"
+
+
 OUTPUT_METRICS = ("rmse", "nrmse", "nll", "coverage95")
 """Per-output scores of a row (:class:`sysid.evaluate.OutputMetrics`)."""
 
@@ -104,8 +109,7 @@ def per_output_markdown(summary: list[dict[str, Any]]) -> str:
             best = min(entries, key=lambda s: s["per_output"][output]["nrmse_mean"])
             for s in entries:
                 scores = s["per_output"][output]
-                cells = [f"{scores[f'{k}_mean']:.3f} ({scores[f'{k}_std']:.3f})"
-                         for k in OUTPUT_METRICS]  # fmt: skip
+                cells = [mean_std(scores, k) for k in OUTPUT_METRICS]
                 if s is best:
                     cells[1] = f"**{cells[1]}**"
                 lines.append(f"| {dataset} | {output} | {s['model']} | " + " | ".join(cells) + " |")
@@ -131,7 +135,7 @@ def markdown_table(summary: list[dict[str, Any]], metric: str = "rmse") -> str:
                     f"diverged ({cell[d, m]['diverged']}/{len(cell[d, m]['seeds'])} seeds)"
                 )
                 continue
-            text = f"{cell[d, m][f'{metric}_mean']:.3f} ({cell[d, m][f'{metric}_std']:.3f})"
+            text = mean_std(cell[d, m], metric)
             cells.append(f"**{text}**" if m == best else text)
         lines.append(f"| {d} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -148,13 +152,13 @@ def comparison_html(summary: list[dict[str, Any]], metric: str = "rmse") -> str:
     """The Table 2 layout as an HTML page: ``mean (std)`` per dataset and model."""
     cells: dict[str, dict[str, str]] = {}
     for s in summary:
-        mean, std = s[f"{metric}_mean"], s[f"{metric}_std"]
-        text = f"{mean:.3f} ({std:.3f})" if mean is not None else f"diverged ({s['diverged']})"
+        diverged = s[f"{metric}_mean"] is None
+        text = f"diverged ({s['diverged']})" if diverged else mean_std(s, metric)
         cells.setdefault(s["dataset"], {})[s["model"]] = text
     table = pd.DataFrame(cells).T.fillna("n.a.").to_html(border=0)
     rows = [
         {"dataset": s["dataset"], "output": o, "model": s["model"]}
-        | {k: f"{v[f'{k}_mean']:.3f} ({v[f'{k}_std']:.3f})" for k in OUTPUT_METRICS}
+        | {k: mean_std(v, k) for k in OUTPUT_METRICS}
         for s in summary
         if s.get("per_output") and len(s["per_output"]) > 1
         for o, v in s["per_output"].items()
@@ -249,10 +253,10 @@ def bench_sysid(
                     continue
                 progress.update(bar, description=f"{job}: training")
                 result = futures[key].result()
+                units = dataset_units(dataset)
                 recorded = record_training(
                     result, digests[dataset.name], commit, experiment_id,
-                    parent_run_id=parent.info.run_id, store=Path(store),
-                    figure_units=dataset_units(dataset),
+                    parent_run_id=parent.info.run_id, store=Path(store), figure_units=units,
                 )  # fmt: skip
                 if seed == seeds[0] and result.predictions is not None:
                     title = (
@@ -260,9 +264,7 @@ def bench_sysid(
                         f"RMSE {result.row.rmse:.4g}"
                     )
                     outputs = [c.column for c in dataset.outputs]
-                    figure = prediction_figure(
-                        title, result.predictions, outputs, **dataset_units(dataset)
-                    )
+                    figure = prediction_figure(title, result.predictions, outputs, **units)
                     write_html(figure, figure_dir / f"{dataset.name}-{model}.html")
                 record = {
                     "row": asdict(result.row), "run_id": recorded.run_id,

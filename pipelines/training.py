@@ -118,7 +118,7 @@ def _train_and_evaluate(
     except FloatingPointError as error:  # an unstable model's free simulation diverged
         failure = str(error)
     predict_seconds = time.perf_counter() - start
-    train_std = dataset.normalization.y_std
+    train_std = spec.normalization.y_std  # the training split's, as the model was normalized
     score = metrics(predictions, train_std) if predictions is not None else None
     per_output = (
         {c.column: asdict(m) for c, m in zip(dataset.outputs, score.per_output, strict=True)}

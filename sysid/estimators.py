@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Self
 import numpy as np
 
 from sysid.data import DataError, Dataset
+from sysid.data.experiment import frame_values
 from sysid.evaluate import training_recordings
 from sysid.models import model_configuration
 from sysid.persistence import ModelSpec, TrainedModel, load_model, save_model
@@ -118,8 +119,10 @@ class Estimator:
 
         Returns:
             A frame on ``frame``'s index: ``mean.<y>``, ``std.<y>`` and the Gaussian 90 %
-            interval ``q05.<y>``, ``q95.<y>`` per output, original units; the first
-            :attr:`lag` rows of each experiment are the given outputs with std 0.
+            interval ``q05.<y>``, ``q95.<y>`` per output, original units. The first
+            :attr:`lag` rows of each experiment are what the model makes of them: the given
+            outputs with std 0 for the NARX models, PR-SSM's filtered prediction from its
+            recognition model.
 
         Raises:
             DataError: a missing or non-numeric column, NaN/Inf, or an experiment not longer
@@ -144,8 +147,8 @@ class Estimator:
                     "frame", f"an experiment of {len(rows)} rows; the model needs more than "
                     f"{trained.lag} (its history)",
                 )  # fmt: skip
-            u = _numeric(rows, u_cols)
-            y_init = _numeric(rows.iloc[: trained.lag], y_cols)
+            u = frame_values(rows, u_cols, "frame")
+            y_init = frame_values(rows.iloc[: trained.lag], y_cols, "frame")
             mean, std = trained.predict(u, y_init)
             columns: dict[str, np.ndarray] = {}
             for k, name in enumerate(spec.outputs):
@@ -184,19 +187,6 @@ def _column(frame: pd.DataFrame, column: str) -> str:
         if candidate in frame.columns:
             return candidate
     raise DataError("frame", f"no column '{column}' or '{bare}' (columns: {list(frame.columns)})")
-
-
-def _numeric(rows: pd.DataFrame, columns: list[str]) -> np.ndarray:
-    import pandas as pd
-
-    for c in columns:
-        if not pd.api.types.is_numeric_dtype(rows[c]) or rows[c].dtype == bool:
-            raise DataError("frame", f"column '{c}' is {rows[c].dtype}, not numeric")
-    values: np.ndarray = rows[columns].to_numpy(np.float64)
-    if not np.isfinite(values).all():
-        row, col = np.argwhere(~np.isfinite(values))[0]
-        raise DataError("frame", f"NaN/Inf in column '{columns[col]}' at row {rows.index[row]}")
-    return values
 
 
 class ARX(Estimator):

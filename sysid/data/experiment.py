@@ -326,14 +326,10 @@ class Dataset:
             DataError: naming the frame and the problem: a missing or non-numeric column,
                 NaN/Inf (with the row), too few samples for the history.
         """
-        import pandas as pd
-
         source = f"frame '{name}'"
         if missing := [c for c in [*inputs, *outputs] if c not in frame.columns]:
             raise DataError(source, f"no columns {missing} (columns: {list(frame.columns)})")
-        for column in [*inputs, *outputs]:
-            if not pd.api.types.is_numeric_dtype(frame[column]) or frame[column].dtype == bool:
-                raise DataError(source, f"column '{column}' is {frame[column].dtype}, not numeric")
+        frame_values(frame, [*inputs, *outputs], source)  # numeric, finite: checked once
 
         def channel(column: str, role: Role) -> Channel:
             prefix = f"{ROLE_PREFIX[role]}."
@@ -377,3 +373,22 @@ class Dataset:
             for e in self.experiments
         ]
         return pd.concat(frames, ignore_index=True)
+
+
+def frame_values(frame: pd.DataFrame, columns: list[str], source: str) -> NDArray[np.float64]:
+    """The ``columns`` of a pandas frame as float64, shape ``(rows, len(columns))``.
+
+    Raises:
+        DataError: naming ``source``: a non-numeric (or boolean) column, or NaN/Inf with
+            the column and the row's index label.
+    """
+    import pandas as pd
+
+    for c in columns:
+        if not pd.api.types.is_numeric_dtype(frame[c]) or frame[c].dtype == bool:
+            raise DataError(source, f"column '{c}' is {frame[c].dtype}, not numeric")
+    values: NDArray[np.float64] = frame[columns].to_numpy(np.float64)
+    if not np.isfinite(values).all():
+        row, col = np.argwhere(~np.isfinite(values))[0]
+        raise DataError(source, f"NaN/Inf in column '{columns[col]}' at row {frame.index[row]}")
+    return values
