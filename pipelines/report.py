@@ -73,11 +73,9 @@ def write_report(
     return write_text(path, page)
 
 
-def _best(rows: list[dict[str, Any]], key: str, dataset: str, lower: bool = True) -> float | None:
+def _lowest(rows: list[dict[str, Any]], key: str, dataset: str) -> float | None:
     values = [r[key] for r in rows if r["dataset"] == dataset and r[key] is not None]
-    if not values:
-        return None
-    return float(min(values) if lower else max(values))
+    return float(min(values)) if values else None
 
 
 def _summary(rows: list[dict[str, Any]], checks: list[str], policy: dict[str, Any] | None) -> str:
@@ -112,10 +110,10 @@ def _scores_table(rows: list[dict[str, Any]]) -> str:
     body = []
     for r in rows:
         cells = []
-        for key, lower in (("rmse", True), ("nll", True)):
+        for key in ("rmse", "nll"):
             value = r[key]
             text = "diverged" if value is None else f"{value:.4g}"
-            if value is not None and value == _best(rows, key, r["dataset"], lower):
+            if value is not None and value == _lowest(rows, key, r["dataset"]):
                 text = f"<b>{text}</b>"
             cells.append(f"<td class='num'>{text}</td>")
         coverage = "" if r["coverage95"] is None else f"{r['coverage95']:.2f}"
