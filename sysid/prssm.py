@@ -227,7 +227,7 @@ class TransitionModel(PyroModule):
             with pyro.plate("subtrajectories", y.shape[0], dim=-1), poutine.scale(scale=data_scale):
                 with poutine.scale(scale=kl_weight):
                     x1 = pyro.sample("x1", _standard_normal(self.latent_dim))
-                    eps = pyro.sample("eps", _standard_normal(steps - 1, self.latent_dim))
+                    eps = pyro.sample("eps", _transition_noise(steps - 1, self.latent_dim))
                 x = self.rollout(x1, z, eps, u, chol)
                 observed = dist.Normal(x[..., : self.output_dim], self.obs_noise.sqrt())
                 likelihood = observed.to_event(2)  # type: ignore[no-untyped-call]
@@ -247,6 +247,13 @@ def _standard_normal(*shape: int) -> dist.Independent:
     zeros = torch.zeros(shape, dtype=torch.float64)
     normal = dist.Normal(zeros, torch.ones_like(zeros))
     return normal.to_event(len(shape))  # type: ignore[no-untyped-call, no-any-return]
+
+
+def _transition_noise(steps: int, latent_dim: int) -> dist.MaskedDistribution:
+    """The ``eps`` site of model and guide: the same standard normal in both, so its KL is
+    exactly 0; masked, so that neither its log-densities nor the KL are computed (the
+    largest site: ``N B (T - 1) Dx`` values)."""
+    return _standard_normal(steps, latent_dim).mask(False)  # type: ignore[no-untyped-call, no-any-return]
 
 
 class Recognition(nn.Module):
@@ -341,7 +348,7 @@ class VariationalPosterior(PyroModule):
             local = poutine.scale(scale=data_scale * kl_weight)
             with pyro.plate("subtrajectories", y.shape[0], dim=-1), local:
                 pyro.sample("x1", self.q_x1(u, y))
-                pyro.sample("eps", _standard_normal(y.shape[1] - 1, self.latent_dim))
+                pyro.sample("eps", _transition_noise(y.shape[1] - 1, self.latent_dim))
 
 
 @dataclass(frozen=True)
@@ -558,7 +565,9 @@ class PRSSM:
         Returns:
             The loss (negative ELBO per training sample) per step.
         """
-        with seeded(self.seed):  # the recognition network's initialization and sampling
+        # validation off: it checks the arguments and values of every site in every step,
+        # about a tenth of a step; a diverging step still raises (the loss is checked)
+        with seeded(self.seed), pyro.validation_enabled(False):
             return self._fit(recordings, callback, monitor)
 
     def _fit(

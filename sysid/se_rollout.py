@@ -30,6 +30,7 @@ trajectory ``m`` (``M = S B``, sample-major) and latent dimension ``d``,
 
 from __future__ import annotations
 
+import threading
 from typing import Any
 
 import numba
@@ -53,7 +54,7 @@ def _forward(
     """The loop of :class:`SERollout` (module docstring), into the buffers of
     :func:`_buffers`: the states ``(T, Dx, M)`` and what the adjoint needs: ``F``, ``k``,
     ``k K^{-1}``, ``eps / 2 sd`` (the sqrt's adjoint), the same where ``v >= 0`` and else 0
-    (clamp_min's), ``sd`` and where ``log k`` was clamped (``clamped`` comes all False)."""
+    (clamp_min's), ``sd`` and where ``log k`` was clamped."""
     dx, trajectories = x1.shape
     samples, inducing = alpha.shape[1], alpha.shape[2]
     steps, du = noise.shape[0], inputs.shape[2]
@@ -70,18 +71,17 @@ def _forward(
                 features[t, m, d + dx + j] = inputs[t, m, j] ** 2
         log_k = k_all[t]
         for e in range(dx):
-            log_k[e] = features[t] @ weights[e]
+            np.dot(features[t], weights[e], log_k[e])
             for m in range(trajectories):
                 for p in range(inducing):
                     value = log_k[e, m, p] + offset[e, p]
-                    if value > log_variance[e]:  # rounding, at an inducing input
-                        value = log_variance[e]
-                        clamped[t, e, m, p] = True
-                    log_k[e, m, p] = value
+                    clamp = value > log_variance[e]  # rounding, at an inducing input
+                    clamped[t, e, m, p] = clamp
+                    log_k[e, m, p] = log_variance[e] if clamp else value
         with numba.objmode():  # numpy's vectorized exp (numba's own is scalar)
             np.exp(log_k, out=log_k)
         for e in range(dx):
-            kq_all[t, e] = k_all[t, e] @ precision[e]
+            np.dot(k_all[t, e], precision[e], kq_all[t, e])
             for m in range(trajectories):
                 k, kq, a = k_all[t, e, m], kq_all[t, e, m], alpha[e, m // per_sample]
                 var, shift = variance[e], 0.0
@@ -162,12 +162,34 @@ def _buffers(
         np.empty(per_step, dtype),
         np.empty(per_step, dtype),
         np.empty(per_step, dtype),
-        np.zeros((*per_step, inducing), np.bool_),
+        np.empty((*per_step, inducing), np.bool_),
     ]
 
 
 def _numpy(tensor: Tensor) -> NDArray[Any]:
     return np.ascontiguousarray(tensor.detach().numpy())
+
+
+class _Spares:
+    """The buffers of finished backward passes, for the next forward pass of the same sizes
+    (a training step's): fresh ones are page faults, measured at 17 ms of a 54 ms forward
+    pass at the reference configuration. One set of the latest sizes is kept."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._spare: tuple[tuple[Any, ...], list[NDArray[Any]]] | None = None
+
+    def take(self, *sizes: Any) -> list[NDArray[Any]]:
+        with self._lock:
+            spare, self._spare = self._spare, None
+        return spare[1] if spare is not None and spare[0] == sizes else _buffers(*sizes)
+
+    def give(self, sizes: tuple[Any, ...], buffers: list[NDArray[Any]]) -> None:
+        with self._lock:
+            self._spare = (sizes, buffers)
+
+
+_spares = _Spares()
 
 
 class SERollout(torch.autograd.Function):
@@ -191,15 +213,22 @@ class SERollout(torch.autograd.Function):
         arrays = [_numpy(a) for a in (x1, inputs, noise, weights, offset, log_variance,
                                       variance, alpha, precision, process_noise)]  # fmt: skip
         dx, trajectories = x1.shape
-        sizes = (dx, trajectories, alpha.shape[2], noise.shape[0], inputs.shape[2])
-        states, *saved = _buffers(*sizes, arrays[0].dtype)
-        _forward(*arrays, states, *saved)  # type: ignore[call-arg]  # (the lists match its signature)
-        ctx.saved = (*saved, arrays[3], arrays[7], arrays[8])  # with weights, alpha, precision
-        return torch.from_numpy(states)
+        sizes = (dx, trajectories, alpha.shape[2], noise.shape[0], inputs.shape[2],
+                 arrays[0].dtype)  # fmt: skip
+        buffers = _spares.take(*sizes)
+        _forward(*arrays, *buffers)
+        ctx.sizes, ctx.buffers = sizes, buffers
+        ctx.parameters = (arrays[3], arrays[7], arrays[8])  # weights, alpha, precision
+        return torch.from_numpy(buffers[0].copy())  # the states (the buffer is reused)
 
     @staticmethod
     def backward(ctx: Any, grad_states: Tensor) -> tuple[Tensor | None, ...]:
-        grads = [torch.from_numpy(g) for g in _backward(_numpy(grad_states), *ctx.saved)]
+        if ctx.buffers is None:
+            raise RuntimeError("SERollout's backward pass runs once: its buffers are reused")
+        buffers, ctx.buffers = ctx.buffers, None
+        gradients = _backward(_numpy(grad_states), *buffers[1:], *ctx.parameters)
+        _spares.give(ctx.sizes, buffers)
+        grads = [torch.from_numpy(g) for g in gradients]
         g_x1, g_noise, *rest = (g.to(grad_states.dtype) for g in grads)
         return (g_x1, None, g_noise if ctx.needs_input_grad[2] else None, *rest)
 

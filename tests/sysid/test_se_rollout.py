@@ -141,3 +141,29 @@ def test_a_float32_rollout_trains_like_float64() -> None:
         return model.fit([(u, y)])
 
     assert fit("float32") == pytest.approx(fit("float64"), rel=1e-4)
+
+
+def test_reused_buffers_keep_interleaved_passes_apart() -> None:
+    """The buffers of a finished backward pass serve the next forward pass: two graphs
+    alive at once (forward, forward, backward, backward) still get their own gradients, and
+    a second backward pass through one graph is refused, not computed from reused memory."""
+    model = _perturbed_model(Dimensions(3, 1, 1, 5), seed=7)
+    g = torch.Generator().manual_seed(3)
+    u = torch.randn(2, 12, 1, generator=g, dtype=F64)
+
+    def draws() -> list[Tensor]:
+        return [torch.randn(4, 2, 3, generator=g, dtype=F64).requires_grad_(),
+                torch.randn(4, 1, 3, 5, generator=g, dtype=F64),
+                torch.randn(4, 2, 11, 3, generator=g, dtype=F64)]  # fmt: skip
+
+    first, second = draws(), draws()
+    expected = [torch.autograd.grad(model.rollout_autograd(*d, u, model.factor()).sum(), d[0])
+                for d in (first, second)]  # fmt: skip
+    graphs = [model.rollout(*d, u, model.factor()).sum() for d in (first, second)]
+    graphs[0].backward(retain_graph=True)
+    graphs[1].backward()
+    for d, (grad,) in zip((first, second), expected, strict=True):
+        assert d[0].grad is not None
+        assert _relative_error(d[0].grad, grad) < 1e-10
+    with pytest.raises(RuntimeError, match="runs once"):
+        graphs[0].backward()
