@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from sysid.gp.linalg import NotPositiveDefinite
 from sysid.simulate import Step
 
 _SQRT_2PI = math.sqrt(2 * math.pi)
@@ -128,7 +129,9 @@ class ClosedLoopMoments:
     next_cov: Tensor
     """Their joint covariance, ``(H, Dy + Du, Dy + Du)``."""
     lost_from: int | None
-    """The first step whose state variance left ``max_var`` (or was not finite), or ``None``."""
+    """The first step whose state variance left ``max_var`` (or was not finite) or whose
+    moments could not be computed (a covariance no jitter makes positive definite), or
+    ``None``."""
 
 
 def _selection(columns: list[int], size: int, dtype: torch.dtype) -> Tensor:
@@ -239,7 +242,11 @@ def closed_loop(
             su = j_cov @ pre_map.T @ jac  # Cov(J, u_t)
         a_mean, a_cov = _joined(j_mean, j_cov, u_mean, u_cov, su)
         r_mean, r_cov = regressor @ a_mean, regressor @ a_cov @ regressor.T
-        x_mean, x_cov, gain = step(r_mean[None], ((r_cov + r_cov.T) / 2)[None])
+        try:
+            x_mean, x_cov, gain = step(r_mean[None], ((r_cov + r_cov.T) / 2)[None])
+        except NotPositiveDefinite:  # rounding made the state's covariance indefinite
+            lost_from = t
+            break
         x_cov = (x_cov[0] + x_cov[0].T) / 2 + feedback_cov
         cross = a_cov @ regressor.T @ gain[0]  # Cov((J, u_t), x_{t+1})
         f_mean, f_cov = _joined(a_mean, a_cov, x_mean[0], x_cov, cross)

@@ -8,6 +8,10 @@ import torch
 from torch import Tensor
 
 
+class NotPositiveDefinite(ValueError):
+    """A matrix that no jitter up to the largest made positive definite."""
+
+
 @dataclass(frozen=True)
 class CholeskyResult:
     """A lower Cholesky factor and the jitter it took."""
@@ -33,7 +37,8 @@ def jitter_cholesky(
         growth: factor between successive jitters.
 
     Raises:
-        ValueError: when the matrix has NaN/Inf entries or is not PD even with ``max_jitter``.
+        ValueError: when the matrix has NaN/Inf entries.
+        NotPositiveDefinite: when it is not PD even with ``max_jitter``.
     """
     if not torch.isfinite(matrix).all():
         raise ValueError(f"matrix of shape {tuple(matrix.shape)} has NaN/Inf entries")
@@ -48,7 +53,7 @@ def jitter_cholesky(
         if not info.any():
             return CholeskyResult(factor, current)
         current *= growth
-    raise ValueError(
+    raise NotPositiveDefinite(
         f"matrix of shape {tuple(matrix.shape)} is not positive definite even with "
         f"relative jitter {max_jitter:g}"
     )

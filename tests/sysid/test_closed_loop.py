@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from sysid.closed_loop import LinearFeedback, clip_moments, closed_loop
+from sysid.narx import GPNARX
 from tests.gaussians import random_gaussian
 
 F64 = torch.float64
@@ -112,3 +113,26 @@ def test_an_unstable_loop_is_reported_lost_not_nan() -> None:
             torch.zeros(2, dtype=F64), torch.eye(2, dtype=F64), 3, history_y=1, history_u=1,
             feedback_noise=torch.tensor([0.1], dtype=F64), output_noise=torch.zeros(1, dtype=F64),
         )  # fmt: skip
+
+
+def test_a_covariance_moment_matching_cannot_factor_is_reported_lost() -> None:
+    """Rounding in a long, diverging prediction can leave the state's covariance indefinite;
+    moment matching then has no factor even with jitter. The loop is lost from that step
+    (PILCO-PID's cost is 1 there) instead of raising: found on cartpole-latent, where the
+    first iteration's prediction at zero gains ended in a ValueError."""
+    g = torch.Generator().manual_seed(0)
+    u = torch.randn(60, 1, generator=g, dtype=F64)
+    y = torch.cumsum(0.1 * u, 0) + 0.01 * torch.randn(60, 1, generator=g, dtype=F64)
+    model = GPNARX(1, 1, num_inducing=10, num_steps=3, seed=0)
+    model.fit([(u, y)])
+    feedback = LinearFeedback.static(torch.tensor([[-0.5]], dtype=F64), torch.zeros(1, dtype=F64))
+    indefinite = torch.diag(torch.tensor([-1e3], dtype=F64))
+    arguments = dict(history_y=1, history_u=1, feedback_noise=torch.tensor([1e-4], dtype=F64),
+                     output_noise=torch.zeros(1, dtype=F64))  # fmt: skip
+    out = closed_loop(model.step(), feedback, torch.zeros(1, dtype=F64), indefinite, 10,
+                      **arguments)  # type: ignore[arg-type]  # fmt: skip
+    assert out.lost_from == 0
+    assert torch.isinf(out.x_mean[1:]).all() and out.next_mean.shape == (10, 2)
+    fine = closed_loop(model.step(), feedback, torch.zeros(1, dtype=F64),
+                       1e-4 * torch.eye(1, dtype=F64), 10, **arguments)  # type: ignore[arg-type]  # fmt: skip
+    assert fine.lost_from is None and torch.isfinite(fine.x_mean).all()
