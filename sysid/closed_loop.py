@@ -251,6 +251,10 @@ def closed_loop(
         cross = a_cov @ regressor.T @ gain[0]  # Cov((J, u_t), x_{t+1})
         f_mean, f_cov = _joined(a_mean, a_cov, x_mean[0], x_cov, cross)
         offset = torch.cat([mean.new_zeros(ny + nu), a_t])
+        next_mean, next_cov = report @ f_mean, report @ f_cov @ report.T
+        if not (torch.isfinite(next_mean).all() and torch.isfinite(next_cov).all()):
+            lost_from = t  # this step's own moments overflowed: none of it is kept
+            break
         mean = to_next @ f_mean + offset
         cov = to_next @ f_cov @ to_next.T
         cov = (cov + cov.T) / 2
@@ -258,8 +262,8 @@ def closed_loop(
         x_vars.append(x_cov.diagonal())
         u_means.append(u_mean)
         u_vars.append(u_cov.diagonal())
-        next_means.append(report @ f_mean)
-        next_covs.append(report @ f_cov @ report.T)
+        next_means.append(next_mean)
+        next_covs.append(next_cov)
         if not (torch.isfinite(cov).all() and cov.diagonal().max() < max_var):
             lost_from = t + 1
             break

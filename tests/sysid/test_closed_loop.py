@@ -136,3 +136,18 @@ def test_a_covariance_moment_matching_cannot_factor_is_reported_lost() -> None:
     fine = closed_loop(model.step(), feedback, torch.zeros(1, dtype=F64),
                        1e-4 * torch.eye(1, dtype=F64), 10, **arguments)  # type: ignore[arg-type]  # fmt: skip
     assert fine.lost_from is None and torch.isfinite(fine.x_mean).all()
+
+
+def test_a_step_whose_own_moments_overflow_is_not_kept() -> None:
+    """The overflow shows in step 0's own moments (a variance past the largest double): the
+    loop is lost from step 0, so no inf reaches a cost, instead of from step 1 with step 0's
+    inf moments kept."""
+    feedback = LinearFeedback.static(torch.tensor([[0.0]], dtype=F64), torch.zeros(1, dtype=F64))
+    out = closed_loop(
+        _linear_step(torch.tensor([[1e200], [0.0]], dtype=F64)), feedback,
+        torch.tensor([1.0], dtype=F64), torch.eye(1, dtype=F64), 5,
+        history_y=1, history_u=1, feedback_noise=torch.tensor([0.1], dtype=F64),
+        output_noise=torch.zeros(1, dtype=F64),
+    )  # fmt: skip
+    assert out.lost_from == 0
+    assert torch.isfinite(out.x_mean[0]).all() and torch.isinf(out.x_mean[1:]).all()
