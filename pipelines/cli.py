@@ -447,10 +447,44 @@ def bench_speed_command(
     )  # fmt: skip
 
 
+@bench_app.command("plant-model")
+def bench_plant_model_command(
+    plants: Annotated[str, typer.Option(help="Comma-separated PILCO-PID plants.")] = (
+        "cartpole-lag,cartpole-latent"
+    ),
+    seeds: Annotated[str, typer.Option(help="A count N (seeds 1..N) or a list '1,2,3'.")] = "5",
+    json_path: Annotated[Path, typer.Option("--json", help="Output JSON file.")] = Path(
+        "bench/plant-model.json"
+    ),
+) -> None:
+    """PILCO-PID's GP-NARX, fitted on a plant's white-noise rollouts: its one-step against
+    its free-simulation error on held-out ones; JSON, HTML figure, an MLflow run."""
+    from pipelines.bench_plant_model import bench_plant_model, errors_table
+    from policies.pilco_pid import default_config
+    from policies.plants import PLANTS
+
+    plant_list = _split_list(plants)
+    for plant in plant_list:
+        if plant not in PLANTS:
+            raise typer.BadParameter(f"unknown plant '{plant}' (known: {', '.join(PLANTS)})")
+        try:
+            default_config(plant)
+        except ValueError as error:
+            raise typer.BadParameter(str(error)) from None
+    _check_tracking()
+    result = bench_plant_model(plant_list, parse_seeds(seeds), json_path)
+    console.print(errors_table(result["summary"]))
+    console.print(
+        f"wrote {json_path} and {json_path.with_suffix('.html')}; MLflow run {result['run_id']}",
+        soft_wrap=True, highlight=False,
+    )  # fmt: skip
+
+
 @bench_app.command("pilco-pid")
 def bench_pilco_pid_command(
     plant: Annotated[
-        str, typer.Option(help="cartpole-lag, inverted-pendulum, double-integrator.")
+        str,
+        typer.Option(help="cartpole-lag, cartpole-latent, inverted-pendulum, double-integrator."),
     ] = ("cartpole-lag"),
     seeds: Annotated[str, typer.Option(help="A count N (seeds 1..N) or a list '1,2,3'.")] = "5",
     methods: Annotated[str, typer.Option(help="Comma-separated: pilco-pid, bayes-opt.")] = (

@@ -364,17 +364,17 @@ def run_pilco_pid(
 
 
 def default_config(plant: str, seed: int = 0) -> PilcoPidConfig:
-    """The thesis' problem on ``cartpole-lag`` (Sec. 4.3.1: PID on the cart position, PD on
-    the pole angle, eq. 55's Q and R, 25 Hz model, 10 s horizon, 4 random rollouts), and a
-    PD on the ``double-integrator`` test plant.
+    """The thesis' problem on ``cartpole-lag`` and ``cartpole-latent`` (Sec. 4.3.1: PID on
+    the cart position, PD on the pole angle, eq. 55's Q and R, 25 Hz model, 10 s horizon, 4
+    random rollouts), and a PD on the ``double-integrator`` test plant.
 
     Raises:
         ValueError: for a plant without a default problem.
     """
-    if plant in ("cartpole-lag", "inverted-pendulum"):
+    if plant in ("cartpole-lag", "cartpole-latent", "inverted-pendulum"):
         from policies.pid import cartpole_structure
 
-        hold = 4 if plant == "cartpole-lag" else 1  # both then run at 25 Hz
+        hold = 1 if plant == "inverted-pendulum" else 4  # all then run at 25 Hz
         return PilcoPidConfig(
             cartpole_structure(), (0, 1), (1 / 0.2**2, 1 / 0.02**2), (1 / 0.4**2,),
             hold=hold, history_y=4, history_u=6, horizon_seconds=10.0, seed=seed,

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 from policies.plants.base import Controller, Plant, Rollout, Signal, run_episode
 from policies.plants.cartpole_lag import CartpoleLag
+from policies.plants.cartpole_latent import CartpoleLatent
 from policies.plants.double_integrator import DoubleIntegrator
 from policies.plants.gym_pendulum import GymInvertedPendulum
 
 PLANTS: dict[str, type[CartpoleLag] | type[GymInvertedPendulum] | type[DoubleIntegrator]] = {
     "cartpole-lag": CartpoleLag,
+    "cartpole-latent": CartpoleLatent,
     "inverted-pendulum": GymInvertedPendulum,
     "double-integrator": DoubleIntegrator,
 }

@@ -9,6 +9,7 @@ import pytest
 
 from policies.plants import make_plant, run_episode
 from policies.plants.cartpole_lag import CartpoleLag
+from policies.plants.cartpole_latent import CartpoleLatent
 
 pytestmark = pytest.mark.mujoco
 
@@ -26,6 +27,30 @@ def test_the_realized_acceleration_lags_the_command() -> None:
     assert acceleration[:3].max() < 0.2
     assert 0.3 < acceleration[3] < 0.9
     assert 0.95 < acceleration[-5:].mean() < 1.05
+
+
+def test_the_latent_drive_waits_out_its_delay_then_overshoots() -> None:
+    """A 1 m/s^2 step: nothing moves for the 100 ms dead time, the underdamped drive (3 Hz,
+    damping 0.2: 53 % overshoot in theory) then overshoots the command, and it settles on
+    the command within 3 s."""
+    plant = make_plant("cartpole-latent", seed=0)
+    plant.reset(np.zeros(4))
+    assert isinstance(plant, CartpoleLatent)
+    velocities = [0.0]
+    for _ in range(300):
+        plant.step(np.array([1.0]))
+        velocities.append(plant.state[2])
+    acceleration = np.diff(velocities) / plant.dt
+    assert np.abs(acceleration[:10]).max() < 1e-6  # 10 periods of 10 ms: the delay
+    assert 1.4 < acceleration.max() < 1.6
+    assert 0.97 < acceleration[-50:].mean() < 1.03
+
+
+def test_the_latent_drive_refuses_impossible_parameters() -> None:
+    with pytest.raises(ValueError, match=r"multiple of the 0\.001 s physics step"):
+        CartpoleLatent(delay_seconds=0.0625)
+    with pytest.raises(ValueError, match="positive natural frequency and damping"):
+        CartpoleLatent(damping=0.0)
 
 
 def test_sensor_noise_and_clipping() -> None:

@@ -1,0 +1,108 @@
+"""``cartpole-latent``: the cart-pole of ``cartpole-lag`` behind a drive with more hidden state.
+
+The acceleration command reaches the drive after a transport delay (a fieldbus and a
+low-level controller's cycle), and the drive realizes it through a second-order,
+underdamped acceleration loop (natural frequency ``omega``, damping ``zeta``) feeding the
+velocity reference of the same velocity-controlled servo, with the slide's Coulomb friction
+of ``cartpole-lag``. The realized acceleration therefore differs from the command by a dead
+time, an overshoot and the friction: three hidden states and a delay line that no
+measurement sees (the thesis' Fig. 13 robot, where commanded and actual acceleration differ
+through friction, gear and a low-level controller). Measured as ``cartpole-lag``: cart
+position (1 mm noise) and pole angle (0.3 deg noise) at 100 Hz; the same limits end an
+episode.
+
+The defaults (100 ms dead time, a 3 Hz drive with damping 0.2) are those of a cheap
+belt-driven cart under a PC in the loop: USB or fieldbus latency and a low-level
+controller's cycles give dead times of 20-100 ms, a compliant belt a lightly damped
+resonance of a few hertz. The pole (0.6 m) falls with a time constant of about 0.2 s, so
+the delay is half of it. They were chosen by ``deft bench plant-model`` (docs/policies.md):
+at 60 ms, 4 Hz, damping 0.3 the GP-NARX's free-simulation error was no larger than on
+``cartpole-lag``; at these values it is 8 times larger on the cart position and 7 times on
+the pole angle, with a one-step error only 2.2 and 1.4 times larger.
+
+References:
+    Doerr (2021), Sec. 4.3.1 and 7.1.4 (Fig. 13 and 24).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from policies.plants.cartpole_lag import CartpoleLag
+
+
+class CartpoleLatent(CartpoleLag):
+    """The MuJoCo plant (see the module docstring).
+
+    Args:
+        seed: seeds the sensor noise and the initial pole angle.
+        delay_seconds: dead time between command and drive (a multiple of the 1 ms
+            physics step).
+        natural_frequency: the drive's acceleration loop, Hz.
+        damping: its damping ratio.
+        position_noise: std of the cart position sensor, m.
+        angle_noise: std of the pole angle sensor, rad.
+        initial_angle_std: std of the pole's initial angle, rad (cart at rest at 0).
+    """
+
+    name: str = "cartpole-latent"
+
+    def __init__(
+        self,
+        seed: int = 0,
+        *,
+        delay_seconds: float = 0.1,
+        natural_frequency: float = 3.0,
+        damping: float = 0.2,
+        position_noise: float = 0.001,
+        angle_noise: float = math.radians(0.3),
+        initial_angle_std: float = math.radians(1.0),
+    ) -> None:
+        super().__init__(
+            seed, position_noise=position_noise, angle_noise=angle_noise,
+            initial_angle_std=initial_angle_std,
+        )  # fmt: skip
+        h = self.model.opt.timestep
+        self.delay_steps = round(delay_seconds / h)
+        if self.delay_steps < 0 or not math.isclose(self.delay_steps * h, delay_seconds):
+            raise ValueError(
+                f"delay {delay_seconds} s is not a non-negative multiple of the {h} s physics step"
+            )
+        if natural_frequency <= 0 or damping <= 0:
+            raise ValueError(
+                f"the drive needs a positive natural frequency and damping, got "
+                f"{natural_frequency} Hz and {damping}"
+            )
+        self.omega, self.damping = 2 * math.pi * natural_frequency, damping
+        self.jerk = 0.0
+        self.pending: deque[float] = deque()
+
+    def reset(self, initial_state: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        """As :meth:`CartpoleLag.reset`, with the drive at rest and nothing in the delay line."""
+        self.jerk = 0.0
+        self.pending = deque([0.0] * self.delay_steps)
+        return super().reset(initial_state)
+
+    def step(self, command: NDArray[np.float64]) -> tuple[NDArray[np.float64], bool]:
+        """Hold the (clipped) command for one period of 10 physics steps."""
+        target = float(np.clip(command[0], -self.command_limit[0], self.command_limit[0]))
+        h, omega, zeta = self.model.opt.timestep, self.omega, self.damping
+        for _ in range(self.substeps):
+            self.pending.append(target)
+            delayed = self.pending.popleft()
+            # semi-implicit Euler of a'' = omega^2 (u - a) - 2 zeta omega a'
+            self.jerk += h * (
+                omega**2 * (delayed - self.acceleration) - 2 * zeta * omega * self.jerk
+            )
+            self.acceleration += h * self.jerk
+            self.velocity_reference += h * self.acceleration
+            self.data.ctrl[0] = self.velocity_reference
+            mujoco.mj_step(self.model, self.data)
+        x, theta = self.data.qpos
+        unsafe = abs(x) > self.position_limit or abs(theta) > self.angle_limit
+        return self._measure(), bool(unsafe)
