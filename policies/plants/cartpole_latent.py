@@ -16,7 +16,7 @@ belt-driven cart under a PC in the loop: USB or fieldbus latency and a low-level
 controller's cycles give dead times of 20-100 ms, a compliant belt a lightly damped
 resonance of a few hertz. The pole (0.6 m) falls with a time constant of about 0.2 s, so
 the delay is half of it. They were chosen by ``deft bench plant-model`` (docs/policies.md):
-at 60 ms, 4 Hz, damping 0.3 the GP-NARX's free-simulation error was no larger than on
+with 60 ms, 4 Hz and damping 0.3 (two seeds) the free-simulation error was no larger than on
 ``cartpole-lag``; at these values it is 8 times larger on the cart position and 7 times on
 the pole angle, with a one-step error only 2.2 and 1.4 times larger.
 
