@@ -119,6 +119,34 @@ def test_a_diverging_prediction_costs_one_instead_of_nan() -> None:
     assert theta.grad is not None and torch.isfinite(theta.grad).all()
 
 
+def test_a_covariance_left_indefinite_costs_one_from_there() -> None:
+    """Rounding in a long prediction can leave a step's covariance indefinite, where the
+    expected cost's determinant is negative (NaN); found on cartpole-latent, where the
+    policy search then stopped at once ("expected cost is not finite"). Here the model's
+    covariance is pushed indefinite after 10 steps: the cost is 1 from there and its
+    gradient finite."""
+    noise, posterior = _fitted_posterior(0)
+    setup = _setup(noise, posterior)
+    calls = 0
+
+    def indefinite_after_ten(mean: torch.Tensor, cov: torch.Tensor):  # type: ignore[no-untyped-def]
+        nonlocal calls
+        calls += 1
+        out_mean, out_cov, gain = setup.step(mean, cov)
+        if calls > 10:  # the cart position's variance negative: one negative eigenvalue
+            out_cov = out_cov - 10.0 * torch.diag(torch.tensor([1.0, 0.0], dtype=F64))
+        return out_mean, out_cov, gain
+
+    broken = dataclasses.replace(setup, step=indefinite_after_ten)
+    theta = torch.zeros(5, dtype=F64, requires_grad=True)
+    out = predict(broken, theta, torch.zeros(2, 2, dtype=F64), torch.zeros(1, 1, dtype=F64),
+                  torch.zeros(30, 2, dtype=F64))  # fmt: skip
+    assert torch.isfinite(out.cost).all()
+    assert (out.cost[10:] == 1.0).all() and (out.cost[:10] < 1e-3).all()
+    out.cost.sum().backward()
+    assert theta.grad is not None and torch.isfinite(theta.grad).all()
+
+
 # --- against Monte Carlo rollouts of a learned cartpole-lag model under a fixed controller ---
 
 GAINS = torch.tensor([-1.5, 0.0, -0.4, -21.0, -2.5], dtype=F64)  # near the benchmark's
