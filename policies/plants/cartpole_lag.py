@@ -93,13 +93,17 @@ class CartpoleLag:
         """An impulse disturbance on the pole: add ``angular_velocity`` rad/s to it."""
         self.data.qvel[1] += angular_velocity
 
+    def _drive(self, target: float, h: float) -> None:
+        """One physics step of the servo: the realized acceleration follows the target
+        through the first-order lag."""
+        self.acceleration = target + (self.acceleration - target) * math.exp(-h / self.lag_seconds)
+
     def step(self, command: NDArray[np.float64]) -> tuple[NDArray[np.float64], bool]:
         """Hold the (clipped) command for one period of 10 physics steps."""
         target = float(np.clip(command[0], -self.command_limit[0], self.command_limit[0]))
         h = self.model.opt.timestep
-        decay = math.exp(-h / self.lag_seconds)
         for _ in range(self.substeps):
-            self.acceleration = target + (self.acceleration - target) * decay
+            self._drive(target, h)
             self.velocity_reference += h * self.acceleration
             self.data.ctrl[0] = self.velocity_reference
             mujoco.mj_step(self.model, self.data)

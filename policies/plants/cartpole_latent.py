@@ -29,7 +29,6 @@ from __future__ import annotations
 import math
 from collections import deque
 
-import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
@@ -88,21 +87,12 @@ class CartpoleLatent(CartpoleLag):
         self.pending = deque([0.0] * self.delay_steps)
         return super().reset(initial_state)
 
-    def step(self, command: NDArray[np.float64]) -> tuple[NDArray[np.float64], bool]:
-        """Hold the (clipped) command for one period of 10 physics steps."""
-        target = float(np.clip(command[0], -self.command_limit[0], self.command_limit[0]))
-        h, omega, zeta = self.model.opt.timestep, self.omega, self.damping
-        for _ in range(self.substeps):
-            self.pending.append(target)
-            delayed = self.pending.popleft()
-            # semi-implicit Euler of a'' = omega^2 (u - a) - 2 zeta omega a'
-            self.jerk += h * (
-                omega**2 * (delayed - self.acceleration) - 2 * zeta * omega * self.jerk
-            )
-            self.acceleration += h * self.jerk
-            self.velocity_reference += h * self.acceleration
-            self.data.ctrl[0] = self.velocity_reference
-            mujoco.mj_step(self.model, self.data)
-        x, theta = self.data.qpos
-        unsafe = abs(x) > self.position_limit or abs(theta) > self.angle_limit
-        return self._measure(), bool(unsafe)
+    def _drive(self, target: float, h: float) -> None:
+        """One physics step of the drive: the target enters the delay line, and the
+        realized acceleration follows what leaves it, by semi-implicit Euler of
+        ``a'' = omega^2 (u - a) - 2 zeta omega a'``."""
+        self.pending.append(target)
+        delayed = self.pending.popleft()
+        omega, zeta = self.omega, self.damping
+        self.jerk += h * (omega**2 * (delayed - self.acceleration) - 2 * zeta * omega * self.jerk)
+        self.acceleration += h * self.jerk
