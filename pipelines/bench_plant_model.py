@@ -57,19 +57,16 @@ def measure(plants: list[str], seeds: list[int]) -> dict[str, Any]:
     return {"machine": machine_facts(), "config": config, "rows": rows, "summary": summary}
 
 
-def errors_figure(rows: list[dict[str, Any]]) -> go.Figure:
+def errors_figure(summary: list[dict[str, Any]]) -> go.Figure:
     """One-step and free-simulation RMSE per plant and output (mean over seeds, bars: std)."""
     figure = go.Figure()
-    plants = list(dict.fromkeys(r["plant"] for r in rows))
     for key, label in (("one_step_rmse", "one step"), ("free_simulation_rmse", "free simulation")):
         x, y, spread = [], [], []
-        for plant in plants:
-            mine = [r[key] for r in rows if r["plant"] == plant]
-            for k, signal in enumerate(make_plant(plant).outputs):
-                values = [v[k] for v in mine]
-                x.append(f"{plant}<br>{signal.name} ({signal.unit})")
-                y.append(statistics.fmean(values))
-                spread.append(statistics.stdev(values) if len(values) > 1 else 0.0)
+        for entry in summary:
+            for signal in make_plant(entry["plant"]).outputs:
+                x.append(f"{entry['plant']}<br>{signal.name} ({signal.unit})")
+                y.append(entry[f"{key}/{signal.name}"]["mean"])
+                spread.append(entry[f"{key}/{signal.name}"]["std"])
         figure.add_trace(go.Bar(x=x, y=y, name=label, error_y={"type": "data", "array": spread}))
     figure.update_layout(
         title="PILCO-PID's GP-NARX on held-out white-noise rollouts: RMSE, mean (std) over seeds",
@@ -120,7 +117,7 @@ def bench_plant_model(plants: list[str], seeds: list[int], out_json: Path) -> di
                 for key, value in entry.items() if isinstance(value, dict)
             })  # fmt: skip
         write_text(out_json, json.dumps(result, indent=2))
-        html = write_html(errors_figure(result["rows"]), out_json.with_suffix(".html"))
+        html = write_html(errors_figure(result["summary"]), out_json.with_suffix(".html"))
         for path in (out_json, html):
             mlflow.log_artifact(str(path))
     return result

@@ -10,6 +10,7 @@ next sample from noisy measured lags, and the errors of the fed-back predictions
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,8 +47,6 @@ def prediction_errors(plant_name: str, seed: int) -> PredictionErrors:
         ValueError: for a plant without a PILCO-PID problem, or rollouts too short for the
             model's history.
     """
-    import time
-
     config = default_config(plant_name, seed)
     train = random_rollouts(HeldPlant(make_plant(plant_name, seed), config.hold), config)
     test_seed = seed + TEST_SEED_OFFSET
