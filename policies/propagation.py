@@ -141,12 +141,14 @@ def predict(
     c_mean = c_mean + torch.cat([next_goal, torch.zeros(steps, du, dtype=f64)], 1)
     c_cov = cost_map @ loop.next_cov[:steps] @ cost_map.T
     weight = torch.block_diag(setup.error_weight, setup.command_weight)  # type: ignore[no-untyped-call]
-    with torch.no_grad():  # a covariance left indefinite by rounding has no expected cost
-        finite = torch.isfinite(expected_saturating_cost(c_mean, c_cov, 0 * c_mean, weight))
-    if not finite.all():
-        steps = int((~finite).nonzero()[0, 0])
-        c_mean, c_cov = c_mean[:steps], c_cov[:steps]
     cost = expected_saturating_cost(c_mean, c_cov, torch.zeros_like(c_mean), weight)
+    if not (finite := torch.isfinite(cost)).all():
+        # a covariance left indefinite by rounding has no expected cost: lost from there,
+        # recomputed without those steps (their NaN would reach the gradient through a slice)
+        steps = int((~finite).nonzero()[0, 0])
+        cost = expected_saturating_cost(
+            c_mean[:steps], c_cov[:steps], torch.zeros_like(c_mean[:steps]), weight
+        )
     # lost: every later step costs 1 (the saturating cost's limit) instead of overflowing
     # the moments of an unstable closed loop into NaN
     cost = torch.cat([cost, torch.ones(goal.shape[0] - steps, dtype=f64)])
