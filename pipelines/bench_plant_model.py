@@ -21,14 +21,14 @@ from pipelines.files import write_text
 from pipelines.liveness import mark_stale_runs, tracked_run
 from pipelines.tracking import use_tracking_store
 from policies.model_check import TEST_SEED_OFFSET, prediction_errors
-from policies.plants import make_plant
+from policies.plants import PLANTS
 
 EXPERIMENT = "deft-plant-model"
 
 
 def _summary(plant: str, rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Mean and std over the seeds per output, and the free-simulation to one-step ratio."""
-    outputs = [s.name for s in make_plant(plant).outputs]
+    outputs = [s.name for s in PLANTS[plant].outputs]
     out: dict[str, Any] = {"plant": plant, "seeds": len(rows)}
     for k, name in enumerate(outputs):
         for key in ("one_step_rmse", "free_simulation_rmse"):
@@ -63,7 +63,7 @@ def errors_figure(summary: list[dict[str, Any]]) -> go.Figure:
     for key, label in (("one_step_rmse", "one step"), ("free_simulation_rmse", "free simulation")):
         x, y, spread = [], [], []
         for entry in summary:
-            for signal in make_plant(entry["plant"]).outputs:
+            for signal in PLANTS[entry["plant"]].outputs:
                 x.append(f"{entry['plant']}<br>{signal.name} ({signal.unit})")
                 y.append(entry[f"{key}/{signal.name}"]["mean"])
                 spread.append(entry[f"{key}/{signal.name}"]["std"])
@@ -81,7 +81,7 @@ def errors_table(summary: list[dict[str, Any]]) -> Table:
     for header in ("plant", "output", "one step", "free simulation", "ratio (min-max)"):
         table.add_column(header, no_wrap=header in ("plant", "output"))
     for entry in summary:
-        for signal in make_plant(entry["plant"]).outputs:
+        for signal in PLANTS[entry["plant"]].outputs:
             one, free = (
                 entry[f"one_step_rmse/{signal.name}"],
                 entry[f"free_simulation_rmse/{signal.name}"],
