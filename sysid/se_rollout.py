@@ -39,6 +39,8 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
+from sysid.fast_exp import exp_in_place
+
 Array = NDArray[Any]
 
 _compiled = numba.njit(cache=True, error_model="numpy")
@@ -78,8 +80,8 @@ def _forward(
                     clamp = value > log_variance[e]  # rounding, at an inducing input
                     clamped[t, e, m, p] = clamp
                     log_k[e, m, p] = log_variance[e] if clamp else value
-        with numba.objmode():  # numpy's vectorized exp (numba's own is scalar)
-            np.exp(log_k, out=log_k)
+        with numba.objmode():
+            exp_in_place(log_k)
         for e in range(dx):
             np.dot(k_all[t, e], precision[e], kq_all[t, e])
             for m in range(trajectories):

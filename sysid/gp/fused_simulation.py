@@ -25,6 +25,7 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
+from sysid.fast_exp import exp_in_place
 from sysid.gp.sparse import GPPosterior
 from sysid.simulate import Predictive
 
@@ -111,8 +112,8 @@ def _moments(
     for i in range(inducing_count):
         for j in range(inducing_count):
             qq[i, j] += own[i] + own[j]
-    with numba.objmode():  # numpy's vectorized exp: 4x numba's scalar one, 5 us to get there
-        np.exp(qq, out=qq)
+    with numba.objmode():  # a vectorized exp (numba's is scalar), 5 us to get there
+        exp_in_place(qq)
     qq_beta = qq @ beta
     expected_var = variance
     for i in range(inducing_count):
