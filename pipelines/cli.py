@@ -543,7 +543,9 @@ def tune_pid_command(
     model_uri: Annotated[
         str,
         typer.Option(
-            help="A registered dynamics model, e.g. models:/cartpole-lag-gp-narx@champion."
+            help="A registered dynamics model, e.g. models:/cartpole-lag-gp-narx@champion, or "
+            "a gp-narx or msgp that 'deft bench sysid' trained on the plant's rollouts, e.g. "
+            "models:/cartpole-lag-pilco-pid-seed1-msgp@champion."
         ),
     ],
     plant: Annotated[

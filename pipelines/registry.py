@@ -141,11 +141,12 @@ def log_deft_model(kind: str, folder: Path, model_signature: Any, name: str = "m
     return str(info.model_uri)
 
 
-def download_deft_artifact(model_uri: str, kind: str, what: str) -> Path:
-    """Download a registered Deft model and return the folder of its ``kind`` artifact.
+def download_deft_artifacts(model_uri: str) -> dict[str, Path]:
+    """Download a registered Deft model: the folder of each of its artifacts, by kind
+    (``model``: a sysid model, ``pilco_dynamics``, ``pid_policy``, ...).
 
     Raises:
-        ValueError: when the URI names no model, or a model that is not ``what``.
+        ValueError: when the URI names no model, or a model that is not a Deft model.
     """
     import mlflow
     import yaml
@@ -157,9 +158,21 @@ def download_deft_artifact(model_uri: str, kind: str, what: str) -> Path:
         raise ValueError(f"model URI '{model_uri}': {str(error).splitlines()[0]}") from None
     try:
         flavor = yaml.safe_load((local / "MLmodel").read_text())["flavors"]["python_function"]
-        return local / str(flavor["artifacts"][kind]["path"])
-    except (OSError, KeyError, TypeError, yaml.YAMLError):
-        raise ValueError(f"model URI '{model_uri}' is not {what}") from None
+        return {str(k): local / str(v["path"]) for k, v in flavor["artifacts"].items()}
+    except (OSError, KeyError, TypeError, AttributeError, yaml.YAMLError):
+        raise ValueError(f"model URI '{model_uri}' is not a Deft model") from None
+
+
+def download_deft_artifact(model_uri: str, kind: str, what: str) -> Path:
+    """Download a registered Deft model and return the folder of its ``kind`` artifact.
+
+    Raises:
+        ValueError: when the URI names no model, or a model that is not ``what``.
+    """
+    folder = download_deft_artifacts(model_uri).get(kind)
+    if folder is None:
+        raise ValueError(f"model URI '{model_uri}' is not {what}")
+    return folder
 
 
 def register(

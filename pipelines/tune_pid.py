@@ -17,7 +17,7 @@ from prefect import flow
 
 from pipelines.liveness import tracked_run
 from pipelines.policy_registry import dynamics_layout, register_dynamics, register_iteration
-from pipelines.registry import download_deft_artifact
+from pipelines.registry import download_deft_artifacts
 from pipelines.tracking import git_commit, log_dataset_input, use_tracking_store
 from policies.persistence import SavedDynamics, SavedPolicy, load_dynamics
 from policies.pilco_pid import (
@@ -31,17 +31,45 @@ from policies.plants import make_plant
 from policies.plants.base import Plant, Rollout
 from policies.recording import rollouts_dataset
 from sysid.data import read_dataset, write_dataset
+from sysid.in_units import narx_in_units
+from sysid.persistence import load_model
 
 
-def load_registered_dynamics(model_uri: str) -> SavedDynamics:
-    """Download a registered PILCO-PID dynamics model.
+def load_registered_dynamics(model_uri: str, store: str) -> SavedDynamics:
+    """Download a registered dynamics model for PILCO-PID: one of its own, or a GP-NARX or
+    MSGP that ``deft bench sysid`` trained on a plant's rollouts dataset in ``store`` (as a
+    GP-NARX in the plant's units, :func:`sysid.in_units.narx_in_units`; its layout is read
+    from that dataset).
 
     Raises:
-        ValueError: when the URI names no model, or a model that is not one.
+        ValueError: when the URI names no model, a model of neither kind, or a sysid model
+            of another family or of a dataset that holds no plant's rollouts.
     """
-    return load_dynamics(
-        download_deft_artifact(model_uri, "pilco_dynamics", "a PILCO-PID dynamics model")
-    )
+    artifacts = download_deft_artifacts(model_uri)
+    if "pilco_dynamics" in artifacts:
+        return load_dynamics(artifacts["pilco_dynamics"])
+    if "model" not in artifacts:
+        raise ValueError(f"model URI '{model_uri}' is not a dynamics model")
+    trained = load_model(artifacts["model"])
+    try:
+        model = narx_in_units(trained)
+    except ValueError as error:
+        raise ValueError(f"model '{model_uri}': {error}") from None
+    name = trained.spec.dataset
+    dataset = read_dataset(store, name)
+    plant = dataset.info.get("plant")
+    if plant is None:
+        raise ValueError(
+            f"model '{model_uri}' was trained on dataset '{name}', which holds no plant's "
+            "rollouts (no 'plant' in its info)"
+        )
+    layout = {
+        "plant": plant, "inputs": [c.name for c in dataset.inputs],
+        "outputs": [c.name for c in dataset.outputs], "history_y": trained.spec.history_y,
+        "history_u": trained.spec.history_u, "hold": default_config(plant).hold,
+        "dt": dataset.experiments[0].dt, "rollouts_dataset": name,
+    }  # fmt: skip
+    return SavedDynamics(model, layout)
 
 
 def check_fits(model_uri: str, layout: dict[str, Any], plant: Plant, hold: int) -> None:
@@ -127,7 +155,7 @@ def tune_pid(
     import mlflow
 
     experiment = use_tracking_store()  # before the download: the URI resolves in this store
-    saved = load_registered_dynamics(model_uri)
+    saved = load_registered_dynamics(model_uri, store)
     layout = saved.layout
     config = dataclasses.replace(
         default_config(plant, seed), history_y=layout["history_y"], history_u=layout["history_u"],

@@ -54,7 +54,10 @@ def save_dynamics(saved: SavedDynamics, directory: str | Path) -> Path:
             for k, v in saved.model.state_tensors().items()
         }
         save_file(tensors, str(tmp / "weights.safetensors"))
-        spec = {"format": DYNAMICS_FORMAT, "layout": saved.layout,
+        # the target and the linear part decide the output map (a model converted from
+        # the benchmark's units has output targets; PILCO-PID's own, change targets)
+        structure = {"target": saved.model.target, "linear": saved.model.linear}
+        spec = {"format": DYNAMICS_FORMAT, "layout": saved.layout, "structure": structure,
                 "jitter": saved.model.last_jitter}  # fmt: skip
         (tmp / "spec.json").write_text(json.dumps(spec, indent=2))
 
@@ -69,7 +72,8 @@ def load_dynamics(directory: str | Path) -> SavedDynamics:
     try:
         tensors = load_file(str(weights))
         layout = spec["layout"]
-        model = GPNARX(layout["history_u"], layout["history_y"], **DYNAMICS_STRUCTURE)  # type: ignore[arg-type]
+        structure = DYNAMICS_STRUCTURE | spec.get("structure", {})  # none: PILCO-PID's own
+        model = GPNARX(layout["history_u"], layout["history_y"], **structure)
         state = {k: tensors[f"posterior.{k}"] for k in GPPosterior.__dataclass_fields__}
         model.load_state_tensors(state | {k: tensors[k] for k in ("linear", "bias")}, 0, 0)
         model.last_jitter = spec["jitter"]

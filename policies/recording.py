@@ -14,8 +14,10 @@ from sysid.data import Channel, Dataset, Experiment, Protocol, Provenance
 def rollouts_dataset(
     name: str, plant: Plant, rollouts: list[Rollout], history: tuple[int, int], description: str
 ) -> Dataset:
-    """One training experiment per rollout (``rollout-000``, ...), the plant's channels and
-    period, the model's history as the protocol."""
+    """One experiment per rollout (``rollout-000``, ...), the plant's channels and period,
+    the model's history as the protocol. The newest rollout is the test split when there
+    are several (``deft bench sysid`` then scores a model trained on the earlier ones by how
+    it predicts the newest controller's rollout); the plant's name is in ``info``."""
     inputs = tuple(Channel(s.name, "input", s.unit) for s in plant.inputs)
     outputs = tuple(Channel(s.name, "output", s.unit) for s in plant.outputs)
     experiments = []
@@ -30,7 +32,7 @@ def rollouts_dataset(
                 inputs=inputs,
                 outputs=outputs,
                 dt=float(r.t[1] - r.t[0]) if len(r.t) > 1 else plant.dt,
-                split="train",
+                split="test" if k == len(rollouts) - 1 > 0 else "train",
                 provenance=Provenance(f"{plant.name} rollout {k} ({description})", digest),
             )
         )

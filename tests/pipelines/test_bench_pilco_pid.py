@@ -220,3 +220,68 @@ def test_a_lost_prediction_is_a_gap_in_the_band_figure_not_a_warning() -> None:
     figure = band_figure({"row": {"seed": 1}, "bands": [band]}, ["x", "theta"])
     upper = figure.data[0].y
     assert upper[0] == pytest.approx(0.2) and math.isinf(upper[1])
+
+
+def test_a_benchmark_model_of_the_rollouts_starts_tune_pid_in_a_fresh_process(
+    tmp_path: Path, own_tracking_store: str
+) -> None:
+    """``deft bench sysid`` on a plant's rollouts registers a GP-NARX that ``deft tune-pid``
+    starts from (in the plant's units); a model of no plant's rollouts is refused."""
+    import os
+    import subprocess
+    import sys
+
+    import mlflow
+    import torch
+
+    from pipelines.registry import download_deft_artifact
+    from pipelines.tune_pid import identify_plant, load_registered_dynamics
+    from policies.persistence import load_dynamics
+    from sysid.in_units import narx_in_units
+    from sysid.persistence import load_model
+    from tests.conftest import store_with
+
+    store = tmp_path / "store"
+    dataset = identify_plant("double-integrator", str(store), 3)["dataset"]
+    splits = [e.split for e in read_dataset(store, dataset).experiments]
+    assert splits == ["train", "train", "train", "test"]  # the newest rollout is the test
+    cli = [sys.executable, "-m", "pipelines.cli"]
+
+    def run(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([*cli, *args, "--store", str(store)], capture_output=True,
+                              text=True, timeout=600, env=os.environ.copy())  # fmt: skip
+
+    trained = run("bench", "sysid", "--datasets", dataset, "--models", "gp-narx", "--seeds", "1",
+                  "--json", str(tmp_path / "sysid.json"))  # fmt: skip
+    assert trained.returncode == 0, trained.stdout + trained.stderr
+    uri = f"models:/{dataset}-gp-narx@champion"
+    tuned = run("tune-pid", "--plant", "double-integrator", "--model-uri", uri,
+                "--iterations", "1")  # fmt: skip
+    assert tuned.returncode == 0, tuned.stdout + tuned.stderr
+    assert "after 1 iteration(s)" in tuned.stdout
+    client = mlflow.MlflowClient()
+    controller = client.get_model_version("double-integrator-pid", "1")
+    assert controller.tags["source_model"] == uri
+    assert controller.tags["dataset_sha256"] == stored_sha256(store, controller.tags["dataset"])
+    # the first iteration's registered dynamics is the benchmark's model in the plant's units
+    first = client.get_model_version("double-integrator-gp-narx", "2")
+    saved = load_dynamics(download_deft_artifact(f"models:/{first.name}/2", "pilco_dynamics", ""))
+    converted = narx_in_units(load_model(download_deft_artifact(uri, "model", "")))
+    dim = converted.posterior.inducing.shape[1]  # the regressor window's
+    window = torch.linspace(-0.5, 0.5, dim, dtype=torch.float64)[None]
+    cov = 0.01 * torch.eye(dim, dtype=torch.float64)[None]
+    for got, expected in zip(saved.model.step()(window, cov), converted.step()(window, cov),
+                             strict=True):  # fmt: skip
+        torch.testing.assert_close(got, expected, rtol=1e-12, atol=0)
+
+    store_with(store, "synthetic3")
+    done = run("bench", "sysid", "--datasets", "synthetic3", "--models", "arx,gp-narx",
+               "--seeds", "1", "--json", str(tmp_path / "synthetic3.json"))  # fmt: skip
+    assert done.returncode == 0, done.stdout + done.stderr
+    refusals = {
+        "arx": "is a arx; a closed loop takes a gp-narx or an msgp",
+        "gp-narx": "was trained on dataset 'synthetic3', which holds no plant's rollouts",
+    }
+    for model, message in refusals.items():
+        with pytest.raises(ValueError, match=re.escape(message)):
+            load_registered_dynamics(f"models:/synthetic3-{model}@champion", str(store))
