@@ -74,15 +74,14 @@ def stop_children(timeout: float = 1.0) -> None:
 
 def finish(code: int | str | None) -> NoReturn:
     """Exit as the interpreter does, less its teardown of every module (0.5-0.8 s once
-    Prefect and pandas are loaded): non-daemon threads are joined and the ``atexit``
-    handlers (Prefect's log and event drains, logging's flush) run first."""
+    Prefect and pandas are loaded): threading's shutdown first (its exit hooks, which
+    tell thread pools' idle workers to stop, then the join of non-daemon threads; joining
+    them without the hooks waited forever on an idle pool's worker), then the ``atexit``
+    handlers (Prefect's log and event drains, logging's flush)."""
     if isinstance(code, str):  # sys.exit("message")
         print(code, file=sys.stderr)
         code = 1
-    main = threading.main_thread()
-    for thread in threading.enumerate():
-        if thread is not main and not thread.daemon:
-            thread.join()
+    threading._shutdown()  # type: ignore[attr-defined]  # what Py_FinalizeEx calls first
     atexit._run_exitfuncs()
     sys.stdout.flush()
     sys.stderr.flush()

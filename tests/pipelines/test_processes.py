@@ -54,9 +54,12 @@ def _wait_for(condition: Callable[[], bool], seconds: float, what: str) -> None:
 
 FINISH = """
 import atexit, sys, threading, time
+from concurrent.futures import ThreadPoolExecutor
 from pipelines.processes import finish
 atexit.register(print, "atexit handler ran", flush=True)
 threading.Thread(target=lambda: (time.sleep(0.5), print("worker thread done"))).start()
+pool = ThreadPoolExecutor(1)  # kept: its idle worker waits for work until the exit hook
+pool.submit(time.sleep, 0.1).result()
 open("out.txt", "w").write("written")
 finish(sys.argv[1] if sys.argv[1] == "message" else int(sys.argv[1]))
 """
@@ -64,10 +67,11 @@ finish(sys.argv[1] if sys.argv[1] == "message" else int(sys.argv[1]))
 
 @pytest.mark.parametrize(("code", "status"), [("0", 0), ("3", 3), ("message", 1)])
 def test_finish_exits_as_the_interpreter_does(tmp_path: Path, code: str, status: int) -> None:
-    """``deft`` skips the interpreter's teardown, not what a normal exit does first."""
+    """``deft`` skips the interpreter's teardown, not what a normal exit does first (and
+    exits with an idle thread pool, where joining every thread hung)."""
     done = subprocess.run(
         [sys.executable, "-c", FINISH, code], cwd=tmp_path, capture_output=True, text=True,
-        env=os.environ | {"PYTHONPATH": str(Path(__file__).parents[2])},
+        env=os.environ | {"PYTHONPATH": str(Path(__file__).parents[2])}, timeout=60,
     )  # fmt: skip
     assert done.returncode == status, done.stderr
     assert done.stdout.splitlines() == ["worker thread done", "atexit handler ran"]
