@@ -52,8 +52,8 @@ def _normalized_parts(
         return dataclasses.replace(posterior, noise=model.process_noise.detach()), None, None
     if not isinstance(model, GPNARX):
         raise ValueError(
-            f"the model of dataset '{spec.dataset}' is a {spec.model}; a closed loop takes a "
-            "gp-narx or an msgp"
+            f"the model of dataset '{spec.dataset}' is {spec.model}; a closed loop takes "
+            "gp-narx or msgp"
         )
     if model.posterior is None:
         raise ValueError(f"the {spec.model} model of dataset '{spec.dataset}' is not trained")

@@ -279,7 +279,7 @@ def test_a_benchmark_model_of_the_rollouts_starts_tune_pid_in_a_fresh_process(
                "--seeds", "1", "--json", str(tmp_path / "synthetic3.json"))  # fmt: skip
     assert done.returncode == 0, done.stdout + done.stderr
     refusals = {
-        "arx": "is a arx; a closed loop takes a gp-narx or an msgp",
+        "arx": "is arx; a closed loop takes gp-narx or msgp",
         "gp-narx": "was trained on dataset 'synthetic3', which holds no plant's rollouts",
     }
     for model, message in refusals.items():

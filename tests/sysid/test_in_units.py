@@ -91,5 +91,7 @@ def test_a_model_without_a_one_step_gp_is_refused() -> None:
     spec = ModelSpec.for_dataset(dataset, "arx", 1)
     model = spec.build()
     model.fit(training_recordings(dataset))
-    with pytest.raises(ValueError, match="model of dataset 'units' is a arx; a closed loop takes"):
+    with pytest.raises(
+        ValueError, match="model of dataset 'units' is arx; a closed loop takes gp-narx or msgp"
+    ):
         narx_in_units(TrainedModel(spec, model))
