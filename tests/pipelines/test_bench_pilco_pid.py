@@ -226,7 +226,7 @@ def test_a_benchmark_model_of_the_rollouts_starts_tune_pid_in_a_fresh_process(
     tmp_path: Path, own_tracking_store: str
 ) -> None:
     """``deft bench sysid`` on a plant's rollouts registers a GP-NARX that ``deft tune-pid``
-    starts from (in the plant's units); a model of no plant's rollouts is refused."""
+    starts from (in the plant's units)."""
     import os
     import subprocess
     import sys
@@ -235,11 +235,10 @@ def test_a_benchmark_model_of_the_rollouts_starts_tune_pid_in_a_fresh_process(
     import torch
 
     from pipelines.registry import download_deft_artifact
-    from pipelines.tune_pid import identify_plant, load_registered_dynamics
+    from pipelines.tune_pid import identify_plant
     from policies.persistence import load_dynamics
     from sysid.in_units import narx_in_units
     from sysid.persistence import load_model
-    from tests.conftest import store_with
 
     store = tmp_path / "store"
     dataset = identify_plant("double-integrator", str(store), 3)["dataset"]
@@ -274,10 +273,19 @@ def test_a_benchmark_model_of_the_rollouts_starts_tune_pid_in_a_fresh_process(
                              strict=True):  # fmt: skip
         torch.testing.assert_close(got, expected, rtol=1e-12, atol=0)
 
-    store_with(store, "synthetic3")
-    done = run("bench", "sysid", "--datasets", "synthetic3", "--models", "arx,gp-narx",
-               "--seeds", "1", "--json", str(tmp_path / "synthetic3.json"))  # fmt: skip
-    assert done.returncode == 0, done.stdout + done.stderr
+
+def test_a_benchmark_model_of_no_rollouts_or_without_a_one_step_gp_is_refused(
+    tmp_path: Path, own_tracking_store: str
+) -> None:
+    from pipelines.tune_pid import load_registered_dynamics
+    from tests.conftest import store_with
+
+    store = store_with(tmp_path / "store", "synthetic3")
+    command = ["bench", "sysid", "--datasets", "synthetic3", "--models", "arx,gp-narx",
+               "--seeds", "1", "--json", str(tmp_path / "s.json"),
+               "--store", str(store)]  # fmt: skip
+    done = CliRunner().invoke(app, command)
+    assert done.exit_code == 0, done.output
     refusals = {
         "arx": "is arx; a closed loop takes gp-narx or msgp",
         "gp-narx": "was trained on dataset 'synthetic3', which holds no plant's rollouts",
