@@ -447,6 +447,19 @@ def bench_speed_command(
     )  # fmt: skip
 
 
+def _check_pilco_plant(plant: str) -> None:
+    """Refuse a plant that is unknown or has no PILCO-PID problem."""
+    from policies.pilco_pid import default_config
+    from policies.plants import PLANTS
+
+    if plant not in PLANTS:
+        raise typer.BadParameter(f"unknown plant '{plant}' (known: {', '.join(PLANTS)})")
+    try:
+        default_config(plant)
+    except ValueError as error:
+        raise typer.BadParameter(str(error)) from None
+
+
 @bench_app.command("plant-model")
 def bench_plant_model_command(
     plants: Annotated[str, typer.Option(help="Comma-separated PILCO-PID plants.")] = (
@@ -460,17 +473,10 @@ def bench_plant_model_command(
     """PILCO-PID's GP-NARX, fitted on a plant's white-noise rollouts: its one-step against
     its free-simulation error on held-out ones; JSON, HTML figure, an MLflow run."""
     from pipelines.bench_plant_model import bench_plant_model, errors_table
-    from policies.pilco_pid import default_config
-    from policies.plants import PLANTS
 
     plant_list = _split_list(plants)
     for plant in plant_list:
-        if plant not in PLANTS:
-            raise typer.BadParameter(f"unknown plant '{plant}' (known: {', '.join(PLANTS)})")
-        try:
-            default_config(plant)
-        except ValueError as error:
-            raise typer.BadParameter(str(error)) from None
+        _check_pilco_plant(plant)
     _check_tracking()
     result = bench_plant_model(plant_list, parse_seeds(seeds), json_path)
     console.print(errors_table(result["summary"]))
@@ -503,15 +509,7 @@ def bench_pilco_pid_command(
 ) -> None:
     """PILCO-PID and Bayesian optimization from zero gains per seed: rollouts and interaction
     time to success, final cost and gains; JSON, figures, MLflow runs."""
-    from policies.pilco_pid import default_config
-    from policies.plants import PLANTS
-
-    if plant not in PLANTS:
-        raise typer.BadParameter(f"unknown plant '{plant}' (known: {', '.join(PLANTS)})")
-    try:
-        default_config(plant)
-    except ValueError as error:
-        raise typer.BadParameter(str(error)) from error
+    _check_pilco_plant(plant)
     method_list = _split_list(methods)
     if unknown := [m for m in method_list if m not in ("pilco-pid", "bayes-opt")]:
         raise typer.BadParameter(f"unknown methods {unknown} (known: pilco-pid, bayes-opt)")
