@@ -104,6 +104,7 @@ datasets:
     period_known: false
     split: by_column
     history: {u: 1, y: 2}
+    test_noise_std: 0.29  # the test output is noise-free; Table 3's noise std
   synthetic2-published:
     description: Table 3 system 2, published realization (identificationExample3.mat)
     file: sysid_benchmarks/identificationExample3.mat
@@ -114,6 +115,7 @@ datasets:
     period_known: false
     split: by_column
     history: {u: 1, y: 1}
+    test_noise_std: 0.65  # the test output is noise-free; Table 3's noise std
   synthetic3-published:
     description: Table 3 system 3, published realization (identificationExample4.mat)
     file: sysid_benchmarks/identificationExample4.mat
@@ -124,6 +126,7 @@ datasets:
     period_known: false
     split: by_column
     history: {u: 1, y: 1}
+    test_noise_std: 0.07  # the test output is noise-free; Table 3's noise std
   synthetic4-published:
     description: Table 3 system 4, published realization (identificationExample1.mat)
     file: sysid_benchmarks/identificationExample1.mat
@@ -134,6 +137,7 @@ datasets:
     period_known: false
     split: by_column
     history: {u: 1, y: 2}
+    test_noise_std: 0.18  # the test output is noise-free; Table 3's noise std
   # --- a real robot log (ROS1 bag) ---
   jackal:
     bag: bags/jackal_test2.bag

@@ -63,6 +63,7 @@ def summarize(rows: list[BenchmarkRow]) -> list[dict[str, Any]]:
             values = np.array(raw)
             entry[f"{key}_mean"], entry[f"{key}_std"] = float(values.mean()), float(values.std())
         entry["per_output"] = _per_output_summary(group)
+        entry["scored_from"] = next((r.scored_from for r in group if r.scored_from), None)
         summary.append(entry)
     return summary
 
@@ -145,7 +146,23 @@ def benchmark_markdown(summary: list[dict[str, Any]]) -> str:
     """:func:`markdown_table` of the pooled RMSE, then :func:`per_output_markdown` where a
     dataset has several outputs."""
     per_output = per_output_markdown(summary)
-    return markdown_table(summary) + (f"\nPer output:\n\n{per_output}" if per_output else "")
+    return (
+        markdown_table(summary)
+        + scored_from_line(summary)
+        + (f"\nPer output:\n\n{per_output}" if per_output else "")
+    )
+
+
+def scored_from_line(summary: list[dict[str, Any]]) -> str:
+    """Which predictive distribution each model's NLL and coverage come from."""
+    kinds: dict[str, list[str]] = {}
+    for s in summary:
+        if s.get("scored_from") and s["model"] not in kinds.get(s["scored_from"], []):
+            kinds.setdefault(s["scored_from"], []).append(s["model"])
+    if not kinds:
+        return ""
+    parts = "; ".join(f"{kind} ({', '.join(models)})" for kind, models in kinds.items())
+    return f"\nNLL and coverage95 come from each model's predictive distribution: {parts}.\n"
 
 
 def comparison_html(summary: list[dict[str, Any]], metric: str = "rmse") -> str:

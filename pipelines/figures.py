@@ -23,20 +23,21 @@ def prediction_figure(
     units: list[str] | None = None,
     time_unit: str = "s",
 ) -> go.Figure:
-    """Measured test outputs with the free-simulation mean +/- 2 std, one row per output
-    (its axis titled with ``units``), time in ``time_unit``."""
+    """Measured test outputs with the free-simulation mean and central 95 % interval (of the
+    Gaussian or of the sample mixture), one row per output (its axis titled with ``units``),
+    time in ``time_unit``."""
     figure = make_subplots(rows=len(outputs), cols=1, shared_xaxes=True, subplot_titles=outputs)
     for p in predictions:
+        lowers, uppers = p.marginals().interval()
         for k in range(len(outputs)):
             row = k + 1
-            upper = p.mean[:, k] + 2 * p.std[:, k]
-            lower = p.mean[:, k] - 2 * p.std[:, k]
+            upper, lower = uppers[:, k], lowers[:, k]
             band = dict(mode="lines", line={"width": 0}, hoverinfo="skip")
             figure.add_trace(go.Scatter(x=p.t, y=upper, showlegend=False, **band), row=row, col=1)
             figure.add_trace(
                 go.Scatter(
                     x=p.t, y=lower, fill="tonexty", fillcolor="rgba(31,119,180,0.2)",
-                    name=f"{p.experiment} mean +/- 2 std", showlegend=k == 0, **band,
+                    name=f"{p.experiment} 95 % interval", showlegend=k == 0, **band,
                 ),
                 row=row,
                 col=1,

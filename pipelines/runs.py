@@ -45,12 +45,15 @@ class RecordedRun:
 
 
 def predictions_frame(predictions: list[ExperimentPrediction], outputs: list[str]) -> pd.DataFrame:
-    """One row per test sample: experiment, t, measured ``y.*``, ``mean.y.*``, ``std.y.*``."""
+    """One row per test sample: experiment, t, measured ``y.*``, ``mean.y.*``, ``std.y.*``
+    and the central 95 % interval ``lower95.y.*``, ``upper95.y.*``."""
     parts = []
     for p in predictions:
         columns = {"experiment": p.experiment, "t": p.t}
+        lower, upper = p.marginals().interval()
         for k, c in enumerate(outputs):
             columns |= {c: p.y[:, k], f"mean.{c}": p.mean[:, k], f"std.{c}": p.std[:, k]}
+            columns |= {f"lower95.{c}": lower[:, k], f"upper95.{c}": upper[:, k]}
         parts.append(pd.DataFrame(columns).assign(predicted=lambda f, lag=p.lag: f.index >= lag))
     return pd.concat(parts, ignore_index=True)
 

@@ -15,6 +15,7 @@ from torch import Tensor
 from sysid.data import Dataset
 from sysid.evaluate import (
     ExperimentPrediction,
+    Metrics,
     check_test_history,
     metrics,
     predict_test,
@@ -35,9 +36,9 @@ class BenchmarkRow:
     rmse: float | None
     """Free-simulation RMSE on the test data, original units (``None``: diverged)."""
     nll: float | None
-    """Gaussian negative log predictive density per sample, original units."""
+    """Negative log predictive density of the output vector per sample, original units."""
     coverage95: float | None
-    """Share of test samples inside the 95 % predictive interval."""
+    """Share of test samples inside the central 95 % predictive interval."""
     train_seconds: float
     predict_seconds: float
     iterations: int
@@ -51,6 +52,10 @@ class BenchmarkRow:
     per_output: dict[str, dict[str, float]] | None = None
     """Output column -> its ``rmse``, ``nrmse`` (by the training std), ``nll`` and
     ``coverage95`` (:class:`sysid.evaluate.OutputMetrics`); ``None``: diverged."""
+    scored_from: str | None = None
+    """What NLL and coverage were computed from: the ``gaussian`` prediction or the
+    ``sample mixture`` (:mod:`sysid.predictive_density`), with ``, expected over measurement
+    noise`` where the test output is noise-free."""
 
 
 @dataclass
@@ -119,7 +124,10 @@ def _train_and_evaluate(
         failure = str(error)
     predict_seconds = time.perf_counter() - start
     train_std = spec.normalization.y_std  # the training split's, as the model was normalized
-    score = metrics(predictions, train_std) if predictions is not None else None
+    score = (
+        metrics(predictions, train_std, dataset.test_measurement_std)
+        if predictions is not None else None
+    )  # fmt: skip
     per_output = (
         {c.column: asdict(m) for c, m in zip(dataset.outputs, score.per_output, strict=True)}
         if score else None
@@ -129,7 +137,15 @@ def _train_and_evaluate(
         score.rmse if score else None, score.nll if score else None,
         score.coverage95 if score else None,
         train_seconds, predict_seconds, iterations, speed, failure, model.fit_note, per_output,
+        _scored_from(score),
     )  # fmt: skip
     return TrainingResult(
         row, spec, configuration, model.state_tensors(), curve, predictions, started
     )
+
+
+def _scored_from(score: Metrics | None) -> str | None:
+    if score is None:
+        return None
+    noise = ", expected over measurement noise" if score.noise_free_target else ""
+    return score.predictive + noise

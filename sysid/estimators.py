@@ -34,9 +34,6 @@ from sysid.reproducible import one_torch_thread, seeded
 if TYPE_CHECKING:
     import pandas as pd
 
-Z90 = 1.6448536269514722
-"""The standard normal's 95 % quantile: ``q05``, ``q95`` are ``mean -/+ Z90 std``."""
-
 
 class Estimator:
     """A model of :attr:`model_name` with a data-handling front: see the module docstring."""
@@ -118,8 +115,9 @@ class Estimator:
                 column is absent). Outputs after the first :attr:`lag` rows are not read.
 
         Returns:
-            A frame on ``frame``'s index: ``mean.<y>``, ``std.<y>`` and the Gaussian 90 %
-            interval ``q05.<y>``, ``q95.<y>`` per output, original units. The first
+            A frame on ``frame``'s index: ``mean.<y>``, ``std.<y>`` and the central 90 %
+            interval ``q05.<y>``, ``q95.<y>`` per output (the Gaussian's, PR-SSM's sample
+            mixture's; :mod:`sysid.predictive_density`), original units. The first
             :attr:`lag` rows of each experiment are what the model makes of them: the given
             outputs with std 0 for the NARX models, PR-SSM's filtered prediction from its
             recognition model.
@@ -149,12 +147,13 @@ class Estimator:
                 )  # fmt: skip
             u = frame_values(rows, u_cols, "frame")
             y_init = frame_values(rows.iloc[: trained.lag], y_cols, "frame")
-            mean, std = trained.predict(u, y_init)
+            marginals = trained.predictive(u, y_init)
+            lower, upper = marginals.interval(0.90)
+            mean, std = marginals.mean, marginals.std
             columns: dict[str, np.ndarray] = {}
             for k, name in enumerate(spec.outputs):
                 columns |= {f"mean.{name}": mean[:, k], f"std.{name}": std[:, k],
-                            f"q05.{name}": mean[:, k] - Z90 * std[:, k],
-                            f"q95.{name}": mean[:, k] + Z90 * std[:, k]}  # fmt: skip
+                            f"q05.{name}": lower[:, k], f"q95.{name}": upper[:, k]}  # fmt: skip
             parts.append(pd.DataFrame(columns, index=index))
         return pd.concat(parts)
 

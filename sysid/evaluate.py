@@ -6,11 +6,17 @@ training statistics and predictions un-normalized. Metrics pool the predicted sa
 (``t >= L``) of all test experiments:
 
 - ``rmse``: root mean squared error over samples and outputs;
-- ``nll``: Gaussian negative log predictive density per sample (summed over outputs);
-- ``coverage95``: share of (sample, output) pairs inside mean +/- 1.96 std;
+- ``nll``: negative log predictive density of the output vector per sample;
+- ``coverage95``: share of (sample, output) pairs inside the central 95 % interval;
 - per output (:class:`OutputMetrics`): the same three, and ``nrmse``, the output's RMSE
   divided by its training std, so outputs in different units compare (a pooled RMSE in
   original units is ruled by the output with the largest numbers).
+
+Density and interval are those of the model's predictive distribution
+(:mod:`sysid.predictive_density`): Gaussian for the moment-matched models, the mixture of its
+samples for PR-SSM. Where the test output is recorded noise-free
+(:attr:`sysid.data.Dataset.test_measurement_std`), NLL and coverage score a measurement of
+it, in expectation over the measurement noise; the RMSE stays against the noise-free output.
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ from numpy.typing import NDArray
 from torch import Tensor
 
 from sysid.data import Dataset, Experiment, Normalization
+from sysid.predictive_density import Kind, Marginals, expected_under_measurement, scores
 from sysid.simulate import Predictive, Recording
 
 
@@ -56,6 +63,10 @@ class Metrics:
     coverage95: float
     per_output: tuple[OutputMetrics, ...] = ()
     """In the dataset's output order."""
+    predictive: Kind = "gaussian"
+    """What NLL and coverage were computed from."""
+    noise_free_target: bool = False
+    """NLL and coverage score a measurement of a noise-free test output (in expectation)."""
 
 
 @dataclass(frozen=True)
@@ -73,6 +84,15 @@ class ExperimentPrediction:
     """Predictive standard deviation, shape ``(T, Dy)``."""
     lag: int
     """Rows before ``lag`` are the given initial outputs."""
+    samples: NDArray[np.float64] | None = None
+    """A sample-based model's noise-free output samples, shape ``(S, T, Dy)``."""
+    noise_std: NDArray[np.float64] | None = None
+    """Their sensor noise std, shape ``(Dy,)``."""
+
+    def marginals(self, start: int = 0) -> Marginals:
+        """The predictive distribution from row ``start`` on."""
+        samples = None if self.samples is None else self.samples[:, start:]
+        return Marginals(self.mean[start:], self.std[start:], samples, self.noise_std)
 
 
 def normalized(experiment: Experiment, norm: Normalization) -> Recording:
@@ -118,18 +138,23 @@ def predict_test(model: Simulator, dataset: Dataset) -> list[ExperimentPredictio
     for e in dataset.split("test"):
         _require_history(dataset, e, model.lag)
         try:
-            mean, std = simulate_in_units(model, norm, e.u, e.y[: model.lag])
+            marginals = predict_in_units(model, norm, e.u, e.y[: model.lag])
         except FloatingPointError as error:
             raise FloatingPointError(f"dataset '{dataset.name}', '{e.name}': {error}") from None
-        predictions.append(ExperimentPrediction(e.name, e.t, e.y, mean, std, model.lag))
+        predictions.append(
+            ExperimentPrediction(
+                e.name, e.t, e.y, marginals.mean, marginals.std, model.lag,
+                marginals.samples, marginals.noise_std,
+            )
+        )  # fmt: skip
     return predictions
 
 
-def simulate_in_units(
+def predict_in_units(
     model: Simulator, norm: Normalization, u: NDArray[np.float64], y_init: NDArray[np.float64]
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Free simulation in original units: ``u (T, Du)``, ``y_init (L, Dy)`` -> mean, std
-    ``(T, Dy)``.
+) -> Marginals:
+    """Free simulation in original units: ``u (T, Du)``, ``y_init (L, Dy)`` -> the predictive
+    distribution at every step ``(T, Dy)``.
 
     Raises:
         FloatingPointError: when the simulation leaves the floating-point range.
@@ -141,7 +166,20 @@ def simulate_in_units(
     mean, var = pred.mean.numpy(), pred.var.numpy()
     if not (np.isfinite(mean).all() and np.isfinite(var).all() and (var >= 0).all()):
         raise FloatingPointError("non-finite prediction")
-    return mean * norm.y_std + norm.y_mean, np.sqrt(var) * norm.y_std
+    std = np.sqrt(var) * norm.y_std
+    if pred.samples is None or pred.noise_var is None:
+        return Marginals(mean * norm.y_std + norm.y_mean, std)
+    samples = pred.samples.numpy() * norm.y_std + norm.y_mean
+    noise_std = np.sqrt(pred.noise_var.numpy()) * norm.y_std
+    return Marginals(mean * norm.y_std + norm.y_mean, std, samples, noise_std)
+
+
+def simulate_in_units(
+    model: Simulator, norm: Normalization, u: NDArray[np.float64], y_init: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Mean and std ``(T, Dy)`` of :func:`predict_in_units`."""
+    marginals = predict_in_units(model, norm, u, y_init)
+    return marginals.mean, marginals.std
 
 
 def pooled_rmse(pairs: list[tuple[Tensor, Tensor]]) -> float:
@@ -154,16 +192,28 @@ def pooled_rmse(pairs: list[tuple[Tensor, Tensor]]) -> float:
 
 
 def metrics(
-    predictions: list[ExperimentPrediction], train_std: NDArray[np.float64] | None = None
+    predictions: list[ExperimentPrediction],
+    train_std: NDArray[np.float64] | None = None,
+    measurement_std: NDArray[np.float64] | None = None,
 ) -> Metrics:
     """RMSE, NLL per sample and 95 % coverage over the predicted samples, pooled and per
-    output (``train_std``, shape ``(Dy,)``, scales the per-output ``nrmse``; 1 without it)."""
+    output (``train_std``, shape ``(Dy,)``, scales the per-output ``nrmse``; 1 without it).
+    With ``measurement_std`` ``(Dy,)`` the outputs are noise-free and NLL and coverage are
+    expectations over a measurement of them."""
     y = np.concatenate([p.y[p.lag :] for p in predictions])
     mean = np.concatenate([p.mean[p.lag :] for p in predictions])
-    std = np.concatenate([p.std[p.lag :] for p in predictions])
+    parts = [p.marginals(p.lag) for p in predictions]
+    if measurement_std is None:
+        point = [scores(m, p.y[p.lag :]) for m, p in zip(parts, predictions, strict=True)]
+    else:
+        point = [
+            expected_under_measurement(m, p.y[p.lag :], measurement_std)
+            for m, p in zip(parts, predictions, strict=True)
+        ]
+    nll = -np.concatenate([s.log_density for s in point])
+    joint_nll = -np.concatenate([s.joint_log_density for s in point])
+    inside = np.concatenate([s.inside for s in point])
     err = y - mean
-    nll = 0.5 * ((err / std) ** 2 + np.log(2 * math.pi * std**2))
-    inside = np.abs(err) <= 1.96 * std
     rmse = np.sqrt(np.mean(err**2, axis=0))
     scale = np.ones(y.shape[1]) if train_std is None else np.asarray(train_std, np.float64)
     per_output = tuple(
@@ -177,7 +227,9 @@ def metrics(
     )
     return Metrics(
         rmse=float(np.sqrt(np.mean(err**2))),
-        nll=float(nll.sum(axis=1).mean()),
+        nll=float(joint_nll.mean()),
         coverage95=float(np.mean(inside)),
         per_output=per_output,
+        predictive=parts[0].kind,
+        noise_free_target=measurement_std is not None,
     )

@@ -23,8 +23,9 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from sysid.data import Dataset, Normalization
-from sysid.evaluate import simulate_in_units
+from sysid.evaluate import predict_in_units
 from sysid.models import SysidModel, make_model
+from sysid.predictive_density import Marginals
 
 FORMAT = "deft-model/1"
 SPEC_FILE = "spec.json"
@@ -115,12 +116,18 @@ class TrainedModel:
         Raises:
             ValueError: for wrong shapes or too few samples.
         """
+        marginals = self.predictive(u, y_init)
+        return marginals.mean, marginals.std
+
+    def predictive(self, u: NDArray[np.float64], y_init: NDArray[np.float64]) -> Marginals:
+        """:meth:`predict`'s whole predictive distribution (Gaussian, or PR-SSM's sample
+        mixture), original units."""
         du, dy = len(self.spec.inputs), len(self.spec.outputs)
         if u.ndim != 2 or u.shape[1] != du or u.shape[0] <= self.lag:
             raise ValueError(f"u has shape {u.shape}; expected (T > {self.lag}, {du})")
         if y_init.shape != (self.lag, dy):
             raise ValueError(f"y_init has shape {y_init.shape}; expected ({self.lag}, {dy})")
-        return simulate_in_units(self.model, self.spec.normalization, u, y_init)
+        return predict_in_units(self.model, self.spec.normalization, u, y_init)
 
 
 def write_folder(final: str | Path, write: Callable[[Path], None]) -> Path:

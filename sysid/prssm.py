@@ -361,6 +361,10 @@ class SampledPrediction:
     """Predictive mean, shape ``(B, T, Dy)``."""
     std: Tensor
     """Predictive std (spread of the noise-free samples plus sensor noise), ``(B, T, Dy)``."""
+    noise_free: Tensor
+    """The samples before sensor noise, ``(S, B, T, Dy)``."""
+    noise_var: Tensor
+    """Sensor noise variance per output, ``(Dy,)``."""
 
     def quantile(self, q: float | Tensor) -> Tensor:
         """Empirical quantiles over the samples: ``(B, T, Dy)``, or ``(Q, B, T, Dy)`` for many."""
@@ -663,12 +667,15 @@ class PRSSM:
             states = model.rollout(x1, z, eps, u, chol)[..., : model.output_dim]
             noise = model.obs_noise.sqrt() * _randn(generator, *states.shape)
             var = states.var(0, unbiased=False) + model.obs_noise
-        return SampledPrediction(states + noise, states.mean(0), var.sqrt())
+        return SampledPrediction(
+            states + noise, states.mean(0), var.sqrt(), states, model.obs_noise.detach()
+        )
 
     def simulate(self, u: Tensor, y_init: Tensor) -> Predictive:
-        """Free simulation of one experiment: ``u (T, Du)``, ``y_init (L, Dy)`` -> ``(T, Dy)``."""
+        """Free simulation of one experiment: ``u (T, Du)``, ``y_init (L, Dy)`` -> ``(T, Dy)``,
+        the mixture of the noise-free samples."""
         pred = self.sample(u.unsqueeze(0), y_init.unsqueeze(0))
-        return Predictive(pred.mean[0], pred.std[0] ** 2)
+        return Predictive(pred.mean[0], pred.std[0] ** 2, pred.noise_free[:, 0], pred.noise_var)
 
 
 def _randn(generator: torch.Generator, *shape: int) -> Tensor:

@@ -27,12 +27,18 @@ Recording = tuple[Tensor, Tensor]
 
 @dataclass(frozen=True)
 class Predictive:
-    """A Gaussian prediction per time step (marginals)."""
+    """A prediction per time step (marginals): Gaussian, or a sample-based model's mixture
+    of its samples (:mod:`sysid.predictive_density`)."""
 
     mean: Tensor
     """Shape ``(T, Dy)``."""
     var: Tensor
     """Shape ``(T, Dy)``."""
+    samples: Tensor | None = None
+    """A sample-based model's noise-free output samples ``(S, T, Dy)``: the prediction is
+    their equal-weight mixture of ``N(sample, noise_var)``."""
+    noise_var: Tensor | None = None
+    """The mixture components' variance per output, ``(Dy,)``."""
 
 
 def regressors(u: Tensor, y: Tensor, history_u: int, history_y: int) -> tuple[Tensor, Tensor]:

@@ -9,7 +9,10 @@ An entry is one of three kinds (see ``datasets/catalog.yaml`` for real ones):
   experiments; experiment k spans rows ``ceil(R k) .. ceil(R (k+1)) - 1``;
   the first N train, the last M test), ``{test_fraction: F}`` (the last F of
   the samples test) or ``by_column`` (test data in each channel's
-  ``test_column``); an optional ``time`` column is checked against ``dt``;
+  ``test_column``); an optional ``time`` column is checked against ``dt``; an optional
+  ``test_noise_std`` (one number, or one per output) says the test outputs are recorded
+  noise-free and what noise a measurement of them carries (NLL and coverage score such a
+  measurement, :mod:`sysid.evaluate`);
 - a ROS bag (``bag:`` and ``mapping:``, see :mod:`sysid.data.bags`);
 - a synthetic system of Table 3 (``synthetic: {system: K, seed: S}``).
 
@@ -44,7 +47,17 @@ from sysid.data.values import history, number, whole
 
 _KINDS = ("file", "bag", "synthetic")
 _KEYS = {
-    "file": {"file", "channels", "dt", "split", "history", "time", "period_known", "description"},
+    "file": {
+        "file",
+        "channels",
+        "dt",
+        "split",
+        "history",
+        "time",
+        "period_known",
+        "description",
+        "test_noise_std",
+    },
     "bag": {"bag", "mapping", "description"},  # the rest is in the mapping file
     "synthetic": {"synthetic", "history", "description"},
 }
@@ -143,6 +156,19 @@ def _period_known(entry: dict[str, Any], blame: _Blame) -> bool:
     if not isinstance(known, bool):
         raise blame.error(f"'period_known' must be true or false, got {known!r}")
     return known
+
+
+def _test_noise_std(entry: dict[str, Any], outputs: int, blame: _Blame) -> str | None:
+    """``info["test_noise_std"]``: one positive std per output, comma-separated."""
+    given = entry.get("test_noise_std")
+    if given is None:
+        return None
+    values = given if isinstance(given, list) else [given] * outputs
+    if len(values) != outputs:
+        raise blame.error(f"'test_noise_std' has {len(values)} values for {outputs} outputs")
+    key = blame.key("test_noise_std")
+    stds = [number(v, key, blame.source, "a positive number", lambda x: x > 0) for v in values]
+    return ",".join(repr(float(v)) for v in stds)
 
 
 def _time(entry: dict[str, Any], blame: _Blame) -> ColumnRef | None:
@@ -347,12 +373,15 @@ def _file_dataset(
                     provenance=Provenance(source, sha256),
                 )
             )
+    info = {"period_known": str(period_known).lower()}
+    if (noise := _test_noise_std(entry, len(outputs), blame)) is not None:
+        info["test_noise_std"] = noise
     return Dataset(
         name=name,
         experiments=tuple(experiments),
         protocol=protocol,
         description=str(entry.get("description", "")),
-        info={"period_known": str(period_known).lower()},
+        info=info,
     )
 
 
@@ -386,7 +415,12 @@ def _synthetic_dataset(name: str, entry: dict[str, Any], blame: _Blame) -> Datas
         experiments=experiments,
         protocol=protocol,
         description=str(entry.get("description", f"Table 3 system {number}, seed {seed}")),
-        info={"period_known": "false", "seed": str(seed), "equation": system.equation},
+        info={
+            "period_known": "false",
+            "seed": str(seed),
+            "equation": system.equation,
+            "test_noise_std": repr(system.noise_std),  # the test output is noise-free
+        },
     )
 
 

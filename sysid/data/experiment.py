@@ -290,6 +290,22 @@ class Dataset:
         return self.experiments[0].dt
 
     @property
+    def test_measurement_std(self) -> NDArray[np.float64] | None:
+        """Per output ``(Dy,)``, where the test outputs are recorded noise-free (a synthetic
+        system's): the std of the noise a measurement of them would carry. ``None`` where
+        the test outputs are measurements (``info["test_noise_std"]``, comma-separated)."""
+        text = self.info.get("test_noise_std")
+        if text is None:
+            return None
+        values = np.array([float(v) for v in text.split(",")])
+        if values.shape != (len(self.outputs),) or not (values > 0).all():
+            raise DataError(
+                f"dataset '{self.name}'",
+                f"info test_noise_std '{text}' must be one positive std per output",
+            )
+        return values
+
+    @property
     def normalization(self) -> Normalization:
         """Statistics of the training split."""
         return Normalization.from_experiments(self.split("train"))

@@ -48,12 +48,14 @@ def test_benchmark_outputs(tmp_path: Path) -> None:
             "failure",
             "note",
             "per_output",
+            "scored_from",
             "run_id",
             "registered_model",
             "registered_version",
         }
         assert row["rmse"] > 0 and 0 <= row["coverage95"] <= 1
         assert row["note"] is None  # no GP fit had to restart
+        assert row["scored_from"] == "gaussian, expected over measurement noise"
     gp = [r for r in saved["rows"] if r["model"] == "gp-narx"]
     assert max(r["rmse"] for r in gp) < 0.5  # Table 1: GP-NARX 0.157 on system 3
     summary = {(s["dataset"], s["model"]): s for s in saved["summary"]}
@@ -134,6 +136,11 @@ def test_prssm_rows_report_iteration_speed(tmp_path: Path) -> None:
     assert row["iterations"] == 20
     assert row["seconds_per_1000_iterations"] == pytest.approx(50 * row["train_seconds"])
     assert math.isfinite(row["rmse"]) and math.isfinite(row["nll"])
+    # synthetic3's test output is noise-free: scored as a measurement, from the samples
+    assert row["scored_from"] == "sample mixture, expected over measurement noise"
+    assert (
+        "sample mixture, expected over measurement noise (prssm)" in (tmp_path / "b.md").read_text()
+    )
 
 
 def test_history_longer_than_a_test_experiment_fails_before_training(

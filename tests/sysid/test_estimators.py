@@ -53,6 +53,9 @@ def test_the_readme_quick_start_runs_and_reproduces_the_benchmark(
     assert rmse == pytest.approx(benchmark["rmse"], rel=1e-9)
     reloaded = PRSSM.load(tmp_path / "models" / "dryer")
     pd.testing.assert_frame_equal(reloaded.predict(test), pred)
+    # the interval is the sample mixture's, not a Gaussian's around the mean
+    z = ((pred[f"q95.{column}"] - pred[f"mean.{column}"]) / pred[f"std.{column}"]).to_numpy()
+    assert not np.allclose(z, 1.6448536269514722, atol=1e-3)
 
 
 def _frames(store: Path, name: str) -> tuple[Dataset, pd.DataFrame, pd.DataFrame]:

@@ -71,6 +71,54 @@ def test_predictions_are_in_original_units(small_dataset: Dataset) -> None:
     np.testing.assert_allclose(pred.std[:, 0], norm.y_std[0])
 
 
+class TwoSamples:
+    """A sample-based model: two trajectories, the last given output plus and minus 1, with
+    sensor noise std 0.5 (normalized units)."""
+
+    lag = 2
+
+    def simulate(self, u: torch.Tensor, y_init: torch.Tensor) -> Predictive:
+        base = y_init[-1:].expand(u.shape[0], -1)
+        samples = torch.stack([base + 1, base - 1])  # (S, T, Dy)
+        noise_var = torch.full((y_init.shape[1],), 0.25, dtype=torch.float64)
+        return Predictive(base.clone(), torch.full_like(base, 1.25), samples, noise_var)
+
+
+def test_a_sample_based_prediction_is_scored_by_its_mixture_in_original_units(
+    small_dataset: Dataset,
+) -> None:
+    (pred,) = predict_test(TwoSamples(), small_dataset)
+    test, norm = small_dataset.split("test")[0], small_dataset.normalization
+    scale, last = norm.y_std[0], test.y[1, 0]
+    assert pred.samples is not None and pred.noise_std is not None
+    np.testing.assert_allclose(pred.samples[:, 0, 0], [last + scale, last - scale])
+    np.testing.assert_allclose(pred.noise_std, [0.5 * scale])
+    score = metrics([pred])
+    assert score.predictive == "sample mixture"
+    y = test.y[2:, 0]
+    density = 0.5 * (  # the mixture's, not the Gaussian's of std sqrt(1.25) scale
+        norm_pdf(y, last + scale, 0.5 * scale) + norm_pdf(y, last - scale, 0.5 * scale)
+    )
+    assert math.isclose(score.nll, float(-np.log(density).mean()), rel_tol=1e-12)
+    gaussian = metrics([dataclasses.replace(pred, samples=None, noise_std=None)])
+    assert gaussian.predictive == "gaussian" and not math.isclose(gaussian.nll, score.nll)
+
+
+def norm_pdf(y: np.ndarray, mean: float, std: float) -> np.ndarray:
+    return np.exp(-0.5 * ((y - mean) / std) ** 2) / math.sqrt(2 * math.pi * std**2)
+
+
+def test_a_noise_free_test_output_is_scored_as_a_measurement_of_it() -> None:
+    y, mean, std = np.array([[0.0], [1.0], [2.0]]), np.array([[0.0], [1.0], [2.4]]), 0.5
+    prediction = ExperimentPrediction("e", np.arange(3.0), y, mean, np.full((3, 1), std), lag=1)
+    score = metrics([prediction], measurement_std=np.array([0.3]))
+    errors = np.array([0.0, 0.4])
+    expected = np.mean((errors**2 + 0.09) / (2 * std**2) + 0.5 * math.log(2 * math.pi * std**2))
+    assert math.isclose(score.nll, expected, rel_tol=1e-12) and score.noise_free_target
+    assert math.isclose(score.rmse, math.sqrt(0.16 / 2))  # against the noise-free output
+    assert 0.9 < score.coverage95 < 1.0 == metrics([prediction]).coverage95
+
+
 def test_too_few_samples_for_the_history_is_refused(small_dataset: Dataset) -> None:
     short = Dataset("short", small_dataset.experiments, Protocol(history_u=25, history_y=1))
     with pytest.raises(ValueError, match="'train' has 20 samples, too few for the history 25"):

@@ -106,6 +106,9 @@ def test_mimo_shapes() -> None:
     assert pred.quantile(torch.tensor([0.05, 0.5, 0.95])).shape == (3, 5, 15, 3)
     single = model.simulate(u[0], y_init[0])
     assert single.mean.shape == single.var.shape == (15, 3)
+    assert single.samples is not None and single.noise_var is not None
+    assert single.samples.shape == (model.predict_samples, 15, 3)  # noise-free, the mixture's
+    torch.testing.assert_close(single.var, single.samples.var(0, unbiased=False) + single.noise_var)
     assert torch.isfinite(pred.samples).all() and (pred.std > 0).all()
 
 

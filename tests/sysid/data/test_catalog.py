@@ -180,6 +180,29 @@ def test_csv_with_time_column_builds(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(
+    ("name", "expected"),
+    [("synthetic1", [0.29]), ("synthetic5", [0.0025]), ("synthetic4-published", [0.18]),
+     ("dryer", None)],
+)  # fmt: skip
+def test_noise_free_test_outputs_carry_the_noise_of_a_measurement(
+    catalog: dict[str, dict[str, object]], name: str, expected: list[float] | None
+) -> None:
+    std = build_dataset(name, catalog[name], RAW).test_measurement_std
+    assert (std is None) if expected is None else std.tolist() == expected  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize(
+    ("given", "message"),
+    [([0.1, 0.2], "'test_noise_std' has 2 values for 1 outputs"),
+     (0.0, "'test_noise_std' must be a positive number, got 0.0"),
+     ("loud", "'test_noise_std' must be a positive number, got 'loud'")],
+)  # fmt: skip
+def test_a_bad_test_noise_std_is_refused(tmp_path: Path, given: object, message: str) -> None:
+    with pytest.raises(DataError, match=message):
+        build_dataset("x", entry(write_csv(tmp_path, GOOD), test_noise_std=given), tmp_path)
+
+
+@pytest.mark.parametrize(
     ("name", "content", "message"),
     [
         ("missing.csv", None, "file not found"),
