@@ -645,19 +645,21 @@ def bench_ddopg_command(
         _fail(error)
     for entry in result["summary"]:
         extra = (
-            f", steps to 95: median {entry['steps_to_95_median']:.0f} "
-            f"({entry['reached_95']}/{entry['seeds']} reached; the others count as the budget)"
-            if "steps_to_95_median" in entry
+            f", steps to 95: median {entry['eval_steps_to_95_median']:.0f} "
+            f"({entry['eval_reached_95']}/{entry['seeds']} reached; the others count as the "
+            f"budget; training episodes: median {entry['steps_to_95_median']:.0f})"
+            if "eval_steps_to_95_median" in entry
             else ""
         )
-        if entry.get("steps_to_95_median_started_below") is not None:
+        if entry.get("eval_steps_to_95_median_started_below") is not None:
             extra += (
-                f"; over the {entry['seeds_started_below_95']} seeds that started below 95: "
-                f"median {entry['steps_to_95_median_started_below']:.0f}"
+                f"; over the {entry['eval_seeds_started_below_95']} seeds that started below "
+                f"95: median {entry['eval_steps_to_95_median_started_below']:.0f}"
             )
         console.print(
-            f"{entry['env']} {escape(entry['algo'])}: final return "
-            f"{entry['final_return_mean']:.1f} +/- {entry['final_return_std']:.1f}{extra}",
+            f"{entry['env']} {escape(entry['algo'])}: evaluation return "
+            f"{entry['eval_final_return_mean']:.1f} +/- {entry['eval_final_return_std']:.1f} "
+            f"(training episodes {entry['final_return_mean']:.1f}){extra}",
             highlight=False,
         )
     console.print(f"wrote {json_path}, its .md and figures; runs in MLflow", soft_wrap=True)

@@ -12,9 +12,11 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch import Tensor
 from tqdm import tqdm
 
+from policies.evaluation import Act, Evaluator
 from policies.learning_curve import LearningCurve
 from policies.mlp_policy import MlpShape, actions, initial_parameters
 from policies.surrogate import (
@@ -198,20 +200,41 @@ class Ddopg:
         self.params = params.detach()
         return float(surrogate), float(ess)
 
+    def act(self) -> Act:
+        """The current deterministic policy."""
+        shape, params = self.shape, self.params
+
+        def policy(observation: NDArray[np.float64]) -> NDArray[np.float64]:
+            with torch.no_grad():
+                return actions(shape, params, torch.from_numpy(observation)).numpy()
+
+        return policy
+
     def train(
-        self, steps: int, callback: Callback | None = None, progress: bool = False
+        self,
+        steps: int,
+        callback: Callback | None = None,
+        progress: bool = False,
+        evaluator: Evaluator | None = None,
     ) -> LearningCurve:
-        """Iterate until ``steps`` more environment steps are collected."""
+        """Iterate until ``steps`` more environment steps are collected (``evaluator``: the
+        policy after each update where an evaluation is due, and the final one)."""
         target = self.total_steps + steps
         bar = tqdm(total=steps, desc="DD-OPG", unit="step", disable=not progress, leave=False)
         iteration = len(self.buffer)
+        if evaluator is not None:
+            evaluator.maybe_evaluate(self.total_steps, self.act)
         while self.total_steps < target:
             before = self.total_steps
             metrics = self.iterate()
+            if evaluator is not None:
+                evaluator.maybe_evaluate(self.total_steps, self.act)
             bar.update(self.total_steps - before)
             bar.set_postfix(ret=f"{metrics['return']:.1f}")
             if callback is not None:
                 callback(iteration, metrics)
             iteration += 1
+        if evaluator is not None:
+            evaluator.finish(self.total_steps, self.act)
         bar.close()
         return self.curve

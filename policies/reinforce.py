@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from torch import nn
 from tqdm import tqdm
 
+from policies.evaluation import Act, Evaluator
 from policies.learning_curve import LearningCurve
 
 Callback = Callable[[int, dict[str, float]], None]
@@ -98,8 +99,10 @@ def train_reinforce(
     config: ReinforceConfig | None = None,
     callback: Callback | None = None,
     progress: bool = False,
+    evaluator: Evaluator | None = None,
 ) -> LearningCurve:
-    """Train for ``steps`` environment steps (whole batches; the last may be cut short)."""
+    """Train for ``steps`` environment steps (whole batches; the last may be cut short);
+    ``evaluator``: the mean action of the current policy where an evaluation is due."""
     cfg = config or ReinforceConfig()
     torch.manual_seed(seed)
     space = env.action_space
@@ -118,7 +121,18 @@ def train_reinforce(
     total, iteration = 0, 0
     observation, _ = env.reset(seed=seed)
     bar = tqdm(total=steps, desc="REINFORCE", unit="step", disable=not progress, leave=False)
+
+    def mean_action() -> Act:
+        def act(state: NDArray[np.float64]) -> NDArray[np.float64]:
+            with torch.no_grad():
+                mean = policy.mean(torch.from_numpy(state)).numpy()
+            return np.asarray(np.clip(mean, low, high), dtype=np.float64)
+
+        return act
+
     while total < steps:
+        if evaluator is not None:  # the policy changes only between batches
+            evaluator.maybe_evaluate(total, mean_action)
         paths: list[tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]] = []
         collected = 0
         states, taken, rewards = [], [], []
@@ -159,5 +173,7 @@ def train_reinforce(
         if callback is not None and curve.returns:
             callback(iteration, {"return": curve.returns[-1], "env_steps": float(total)})
         iteration += 1
+    if evaluator is not None:
+        evaluator.finish(total, mean_action)
     bar.close()
     return curve

@@ -43,7 +43,7 @@ def test_bench_writes_rows_curves_figures_and_runs(tmp_path: Path, own_tracking_
     assert result["config"]["ddopg"]["cartpole/ddopg"]["sigma"] == 1.0
     assert "| cartpole | ppo | 1 |" in out.with_suffix(".md").read_text()
     assert (tmp_path / "ddopg-figures" / "cartpole.html").stat().st_size > 1000
-    assert assert_pages_self_contained(tmp_path) == 2  # written and logged
+    assert assert_pages_self_contained(tmp_path) == 2 * 2  # written and logged
     runs = mlflow.search_runs(filter_string="tags.env = 'cartpole'", search_all_experiments=True)
     assert sorted(runs["tags.algo"]) == ["ddopg", "ppo", "reinforce"]
     ddopg_run = runs[runs["tags.algo"] == "ddopg"]["run_id"].iloc[0]
@@ -54,17 +54,33 @@ def test_bench_writes_rows_curves_figures_and_runs(tmp_path: Path, own_tracking_
     assert logged.steps_to(95.0) == rows["ddopg"]["steps_to_95"]
     assert logged.steps[-1] == rows["ddopg"]["env_steps"]
     assert float(logged.smoothed()[-1]) == pytest.approx(rows["ddopg"]["final_return"])
+    # the evaluation curve: step 0, every 500 training steps after an update, the end
+    evaluations = {e["algo"]: e for e in result["evaluations"]}
+    assert evaluations["ddopg"]["steps"] == [0, rows["ddopg"]["env_steps"]]
+    assert evaluations["reinforce"]["steps"] == [0, 300]  # one batch, cut at the budget
+    assert evaluations["ppo"]["steps"] == [0, 2048]  # the update after its first rollout
+    for algo, row in rows.items():
+        assert row["eval_first_return"] == evaluations[algo]["returns"][0]
+        assert row["eval_final_return"] == evaluations[algo]["returns"][-1]
+    history = mlflow.MlflowClient().get_metric_history(ddopg_run, "eval_return")
+    assert [m.value for m in sorted(history, key=lambda m: m.step)] == evaluations["ddopg"][
+        "returns"
+    ]
+    assert (tmp_path / "ddopg-figures" / "cartpole-training.html").stat().st_size > 1000
 
 
 def test_the_summary_counts_every_seed() -> None:
     """Median steps to 95 over all seeds, a seed that never reached it at its budget."""
     rows = [
         {"env": "cartpole", "algo": "ddopg", "steps_to_95": s, "env_steps": 3000,
-         "final_return": f, "first_return": first}
+         "final_return": f, "first_return": first,
+         "eval_steps_to_95": s and s + 500, "eval_final_return": f + 1, "eval_first_return": first}
         for s, f, first in ((1000, 99.0, 100.0), (None, 40.0, 9.0), (2000, 97.0, 12.0),
                             (None, 60.0, 94.9))
     ]  # fmt: skip
     (entry,) = summarize(rows)
+    assert entry["eval_steps_to_95_median"] == 2750.0  # median of 1500, 2500, 3000, 3000
+    assert entry["eval_final_return_mean"] == 75.0 and entry["eval_reached_95"] == 2
     assert entry["seeds"] == 4 and entry["reached_95"] == 2
     assert entry["steps_to_95_median"] == 2500.0  # median of 1000, 2000, 3000, 3000
     assert entry["steps_to_95_mean"] == 1500.0 and entry["final_return_mean"] == 74.0
