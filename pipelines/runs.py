@@ -120,6 +120,8 @@ def record_training(
             mlflow.set_tag("failure", row.failure)
         if row.note is not None:
             mlflow.set_tag("note", row.note)
+        if row.scored_from is not None:  # what nll and coverage95 were computed from
+            mlflow.set_tag("scored_from", row.scored_from)
         with tempfile.TemporaryDirectory(prefix="deft-run-") as folder:
             tmp = Path(folder)
             title = f"{row.dataset}: {row.model} (seed {row.seed})"

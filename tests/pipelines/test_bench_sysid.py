@@ -86,6 +86,7 @@ def test_benchmark_is_tracked_as_parent_and_nested_runs(tmp_path: Path) -> None:
     for _, child in children.iterrows():
         assert child["metrics.rmse"] == by_model[child["tags.model"]]["rmse"]
         assert child["params.dataset"] == "synthetic2" and len(child["params.dataset_sha256"]) == 64
+        assert child["tags.scored_from"] == "gaussian, expected over measurement noise"
     artifacts = {a.path for a in mlflow.MlflowClient().list_artifacts(parent_id)}
     assert {"tracked.json", "tracked.md", "tracked.html"} <= artifacts
 
