@@ -51,9 +51,11 @@ def _ddopg(evaluator: Evaluator | None) -> list[float]:
     "train",
     [
         _ddopg,
-        lambda evaluator: train_reinforce(
-            make_env("cartpole"), 3, 400, ReinforceConfig(batch_steps=200), evaluator=evaluator
-        ).returns,
+        lambda evaluator: (
+            train_reinforce(
+                make_env("cartpole"), 3, 400, ReinforceConfig(batch_steps=200), evaluator=evaluator
+            ).returns
+        ),
         lambda evaluator: train_ppo(make_env("cartpole"), 3, 64, evaluator=evaluator).returns,
     ],
     ids=["ddopg", "reinforce", "ppo"],
