@@ -174,14 +174,6 @@ def predict_in_units(
     return Marginals(mean * norm.y_std + norm.y_mean, std, samples, noise_std)
 
 
-def simulate_in_units(
-    model: Simulator, norm: Normalization, u: NDArray[np.float64], y_init: NDArray[np.float64]
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Mean and std ``(T, Dy)`` of :func:`predict_in_units`."""
-    marginals = predict_in_units(model, norm, u, y_init)
-    return marginals.mean, marginals.std
-
-
 def pooled_rmse(pairs: list[tuple[Tensor, Tensor]]) -> float:
     """RMSE over all elements of several ``(prediction, target)`` pairs of equal shapes."""
     sq, count = 0.0, 0
