@@ -577,7 +577,7 @@ def tune_pid_command(
 
 def _ddopg_seeds(text: str) -> list[int]:
     """A count N means the first N of the thesis' seeds; a list names them."""
-    from pipelines.bench_ddopg import THESIS_SEEDS
+    from pipelines.ddopg_variants import THESIS_SEEDS
 
     if "," in text:
         return parse_seeds(text)
@@ -616,7 +616,7 @@ def bench_ddopg_command(
 ) -> None:
     """DD-OPG against REINFORCE and SB3 PPO on the same step budget: steps to a return of 95
     on cartpole, final returns, learning curves; JSON, markdown, figures, MLflow runs."""
-    from pipelines.bench_ddopg import ABLATIONS, bench_ddopg, check_algorithms, split_algorithms
+    from pipelines.ddopg_variants import ABLATIONS, check_algorithms, split_algorithms
     from policies.environments import make_env
 
     if ablation is not None:
@@ -637,6 +637,8 @@ def bench_ddopg_command(
         raise typer.BadParameter(f"--steps must be positive, got {steps}")
     _check_tracking()
     _use_prefect()
+    from pipelines.bench_ddopg import bench_ddopg  # Prefect after its API is known
+
     try:
         result = bench_ddopg(
             env_list, algo_list, _ddopg_seeds(seeds), steps, str(json_path), resume

@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from pipelines.bench_ddopg import bench_ddopg, ddopg_config, split_algorithms, summarize
+from pipelines.bench_ddopg import bench_ddopg, summarize
 from pipelines.cli import app
+from pipelines.ddopg_variants import ddopg_config, split_algorithms
 from pipelines.train_ddopg import load_registered, train_ddopg
 from policies.ddopg import rollout
 from policies.environments import make_env
@@ -67,6 +68,24 @@ def test_bench_writes_rows_curves_figures_and_runs(tmp_path: Path, own_tracking_
         "returns"
     ]
     assert (tmp_path / "ddopg-figures" / "cartpole-training.html").stat().st_size > 1000
+
+
+def test_the_benchmark_command_runs_against_the_local_server(
+    tmp_path: Path, own_tracking_store: str
+) -> None:
+    """``deft bench ddopg`` in a fresh process finds Deft's local Prefect server by itself: no
+    temporary server of Prefect's own, which ended under a 76-minute benchmark run (Prefect
+    reads the API URL when it is imported, so the command must not import it before)."""
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    env["PREFECT_SERVER_ALLOW_EPHEMERAL_MODE"] = "false"  # no silent fallback to one
+    command = [sys.executable, "-m", "pipelines.cli", "bench", "ddopg", "--envs", "cartpole",
+               "--algos", "reinforce", "--seeds", "1", "--steps", "200",
+               "--json", str(tmp_path / "b.json")]  # fmt: skip
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600, env=env)
+    output = done.stdout + done.stderr
+    assert done.returncode == 0, output
+    assert "temporary server" not in output and "Traceback" not in output
+    assert "cartpole reinforce: evaluation return" in done.stdout
 
 
 def test_the_summary_counts_every_seed() -> None:
