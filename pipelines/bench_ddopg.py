@@ -1,7 +1,7 @@
 """The policy-gradient benchmark flow (thesis Sec. 11.2-11.3): DD-OPG, REINFORCE and SB3 PPO
 per (environment, seed) on the same step budget; rows, learning curves (mean +/- std of the
 return against environment steps, thesis Fig. 31), the ablations of Figs. 32-34, MLflow.
-The algorithm names are :mod:`pipelines.ddopg_variants`'.
+The algorithm names are those of :mod:`pipelines.ddopg_variants`.
 """
 
 from __future__ import annotations

@@ -72,24 +72,22 @@ class Evaluator:
         self.env = make_env(env_name)
         self.protocol = protocol
         self.curve = LearningCurve()
-        self._next = 0
-
-    def due(self, training_steps: int) -> bool:
-        return training_steps >= self._next
 
     def evaluate(self, training_steps: int, act: Act) -> float:
         """Record the mean return of ``act`` over the protocol's episodes at
-        ``training_steps``; the next evaluation falls at the next multiple after it."""
+        ``training_steps``."""
         p = self.protocol
         returns = [episode_return(self.env, act, p.seed + k) for k in range(p.episodes)]
         mean = float(np.mean(returns))
         self.curve.add(training_steps, mean)
-        self._next = (training_steps // p.every_steps + 1) * p.every_steps
         return mean
 
     def maybe_evaluate(self, training_steps: int, act: Callable[[], Act]) -> None:
-        """:meth:`evaluate` if one is due; ``act`` builds the policy only then."""
-        if self.due(training_steps):
+        """:meth:`evaluate` if one is due (none yet, or a multiple of the protocol's steps
+        passed since the last); ``act`` builds the policy only then."""
+        every = self.protocol.every_steps
+        steps = self.curve.steps
+        if not steps or training_steps >= (steps[-1] // every + 1) * every:
             self.evaluate(training_steps, act())
 
     def finish(self, training_steps: int, act: Callable[[], Act]) -> None:
