@@ -44,7 +44,7 @@ from collections.abc import Callable
 import pyro
 import pyro.distributions as dist
 import torch
-from pyro.nn import PyroModule, PyroParam
+from pyro.nn import PyroParam
 from torch import Tensor
 from torch.distributions import constraints
 
@@ -52,6 +52,7 @@ from sysid.closed_loop import LinearFeedback, closed_loop
 from sysid.evaluate import pooled_rmse
 from sysid.gp import GPPosterior, SquaredExponential, jitter_cholesky
 from sysid.gp.fused_simulation import fused_free_simulation, supports
+from sysid.gp.local_params import LocalParamModule
 from sysid.gp.sparse import Callback
 from sysid.narx import GPNARX, gp_step
 from sysid.simulate import Predictive, Recording, free_simulation
@@ -64,14 +65,14 @@ Policies = list[Policy | None] | None
 ``None`` for open-loop (given) inputs."""
 
 
-class _EmptyGuide(PyroModule):
+class _EmptyGuide(LocalParamModule):
     """Maximum likelihood: no latent sample sites to approximate."""
 
     def forward(self, recordings: list[Recording], policies: Policies = None) -> None:
         return None
 
 
-class MSGP(PyroModule):
+class MSGP(LocalParamModule):
     """Multi-step GP model.
 
     Args:

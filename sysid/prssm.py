@@ -44,13 +44,14 @@ import pyro
 import pyro.distributions as dist
 import torch
 from pyro import poutine
-from pyro.nn import PyroModule, PyroParam
+from pyro.nn import PyroParam
 from torch import Tensor, nn
 from torch.distributions import constraints
 
 from sysid.evaluate import pooled_rmse
 from sysid.gp.kernels import Linear, SquaredExponential
 from sysid.gp.linalg import jitter_cholesky
+from sysid.gp.local_params import LocalParamModule
 from sysid.gp.sparse import Callback
 from sysid.reproducible import seeded
 from sysid.se_rollout import se_rollout
@@ -82,7 +83,7 @@ class Dimensions:
     """``P`` inducing inputs per latent dimension."""
 
 
-class TransitionModel(PyroModule):
+class TransitionModel(LocalParamModule):
     """The generative model ``p``: GP transitions, observations and priors.
 
     Args:
@@ -302,7 +303,7 @@ class Recognition(nn.Module):
         return offset + out[..., : self.latent_dim], std
 
 
-class VariationalPosterior(PyroModule):
+class VariationalPosterior(LocalParamModule):
     """The guide ``q``: Gaussian inducing outputs and the recognition model (eqs. 85-86, 93).
 
     Args:

@@ -5,15 +5,17 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
-from pyro.nn import PyroModule, PyroParam
+from pyro.nn import PyroParam
 from torch import Tensor
 from torch.distributions import constraints
+
+from sysid.gp.local_params import LocalParamModule
 
 CrossCovariance = Callable[[Tensor], tuple[Tensor, Tensor]]
 """``x (N, D) -> (k(x, inducing) (E, N, P), k(x, x) (E, N))``."""
 
 
-class SquaredExponential(PyroModule):
+class SquaredExponential(LocalParamModule):
     r"""SE-ARD kernel, one set of hyperparameters per output.
 
     .. math::
@@ -130,7 +132,7 @@ def _se_scaled(a: Tensor, b: Tensor, variance: Tensor) -> Tensor:
     return variance[:, None, None] * torch.exp(-0.5 * sq.clamp_min(0.0))
 
 
-class Linear(PyroModule):
+class Linear(LocalParamModule):
     r"""Linear kernel with one weight per input dimension and output.
 
     .. math::

@@ -8,12 +8,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
-from pyro.nn import PyroModule, PyroParam
+from pyro.nn import PyroParam
 from torch import Tensor
 from torch.distributions import constraints
 
 from sysid.gp.kernels import SquaredExponential, se_covariance
 from sysid.gp.linalg import jitter_cholesky
+from sysid.gp.local_params import LocalParamModule
 
 Callback = Callable[[int, dict[str, float]], None]
 
@@ -79,7 +80,7 @@ class GPPosterior:
         )
 
 
-class SparseGP(PyroModule):
+class SparseGP(LocalParamModule):
     """FITC sparse GP with one SE-ARD GP per output, sharing the inducing inputs.
 
     References:
