@@ -21,9 +21,13 @@ REPO = Path(__file__).resolve().parents[3]
 
 
 class Scaled(LocalParamModule):
+    scale: torch.Tensor
+
     def __init__(self, scale: float) -> None:
         super().__init__()
-        self.scale = PyroParam(torch.tensor(scale, dtype=torch.float64), constraints.positive)
+        self.scale = PyroParam(  # type: ignore[assignment]
+            torch.tensor(scale, dtype=torch.float64), constraints.positive
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         assert pyro.settings.get("module_local_params")
@@ -31,9 +35,13 @@ class Scaled(LocalParamModule):
 
 
 class GlobalScaled(PyroModule):
+    scale: torch.Tensor
+
     def __init__(self, scale: float) -> None:
         super().__init__()
-        self.scale = PyroParam(torch.tensor(scale, dtype=torch.float64), constraints.positive)
+        self.scale = PyroParam(  # type: ignore[assignment]
+            torch.tensor(scale, dtype=torch.float64), constraints.positive
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return (self.scale * x).detach()
@@ -58,7 +66,7 @@ def test_the_setting_is_on_in_every_concurrent_call_and_off_after_the_last() -> 
         try:
             for _ in range(200):
                 assert float(module(torch.tensor(1.0))) == pytest.approx(expected)
-        except BaseException as error:  # noqa: BLE001 -- reported by the main thread
+        except BaseException as error:  # reported by the main thread
             failures.append(error)
 
     threads = [threading.Thread(target=call, args=(m, i + 1.0)) for i, m in enumerate(modules)]
