@@ -73,7 +73,9 @@ def project_imports() -> dict[str, set[str]]:
 
 def test_no_module_imports_itself_through_others() -> None:
     graph = project_imports()
-    assert "pipelines.predictors" in graph["pipelines.registry"]  # the walk sees imports
+    assert (
+        "pipelines.tracking.predictors" in graph["pipelines.tracking.registry"]
+    )  # the walk sees imports
     try:
         graphlib.TopologicalSorter(graph).prepare()
     except graphlib.CycleError as error:
@@ -84,5 +86,5 @@ def test_the_registry_imports_no_flow() -> None:
     flows = {
         _module_name(p) for p in (REPO / "pipelines").rglob("*.py") if "@flow" in p.read_text()
     }
-    assert "pipelines.train_ddopg" in flows
-    assert not project_imports()["pipelines.registry"] & flows
+    assert "pipelines.flows.train_ddopg" in flows
+    assert not project_imports()["pipelines.tracking.registry"] & flows

@@ -10,8 +10,8 @@ from collections.abc import Iterator
 
 import pytest
 
-from pipelines.config import apply_prefect_defaults
-from pipelines.prefect_server import ensure_prefect_api, stop_server
+from pipelines.runtime.config import apply_prefect_defaults
+from pipelines.runtime.prefect_server import ensure_prefect_api, stop_server
 
 # Before anything imports Prefect: its settings (and so its home) are read at import.
 os.environ["PREFECT_HOME"] = tempfile.mkdtemp(prefix="deft-test-prefect-")

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from pipelines.bench_pilco_pid import bench_pilco_pid
 from pipelines.cli import app
+from pipelines.flows.bench_pilco_pid import bench_pilco_pid
 from sysid.data import list_datasets, read_dataset, stored_sha256
 from tests.pages import assert_pages_self_contained
 
@@ -122,7 +122,7 @@ def test_registered_models_hand_over_to_tune_pid_in_a_fresh_process(
 
 
 def test_a_model_for_other_channels_or_another_period_is_refused() -> None:
-    from pipelines.tune_pid import check_fits
+    from pipelines.flows.tune_pid import check_fits
     from policies.plants import make_plant
 
     plant = make_plant("cartpole-lag")
@@ -143,7 +143,7 @@ def test_a_model_for_other_channels_or_another_period_is_refused() -> None:
 
 
 def test_the_summary_counts_every_seed_a_failure_with_its_budget() -> None:
-    from pipelines.bench_pilco_pid import summarize
+    from pipelines.flows.bench_pilco_pid import summarize
 
     rows = [
         {"method": "pilco-pid", "success": True, "rollouts": 7, "interaction_seconds": 40.0},
@@ -164,8 +164,8 @@ def test_a_model_from_white_noise_rollouts_is_registered_and_tuned_from(
 ) -> None:
     import mlflow
 
-    from pipelines.report import policy_section
-    from pipelines.tune_pid import identify_plant, tune_pid
+    from pipelines.flows.tune_pid import identify_plant, tune_pid
+    from pipelines.reports.report import policy_section
 
     store = tmp_path / "store"
     identified = identify_plant("double-integrator", str(store), 3)
@@ -212,7 +212,7 @@ def test_a_model_from_white_noise_rollouts_is_registered_and_tuned_from(
 def test_a_lost_prediction_is_a_gap_in_the_band_figure_not_a_warning() -> None:
     import math
 
-    from pipelines.bench_pilco_pid import band_figure
+    from pipelines.flows.bench_pilco_pid import band_figure
 
     inf = math.inf
     band = {"iteration": 1, "mean": [[0.0, 0.0], [inf, inf]], "std": [[0.1, 0.2], [inf, inf]],
@@ -234,8 +234,8 @@ def test_a_benchmark_model_of_the_rollouts_starts_tune_pid_in_a_fresh_process(
     import mlflow
     import torch
 
-    from pipelines.registry import download_deft_artifact
-    from pipelines.tune_pid import identify_plant
+    from pipelines.flows.tune_pid import identify_plant
+    from pipelines.tracking.registry import download_deft_artifact
     from policies.persistence import load_dynamics
     from sysid.in_units import narx_in_units
     from sysid.persistence import load_model
@@ -277,7 +277,7 @@ def test_a_benchmark_model_of_the_rollouts_starts_tune_pid_in_a_fresh_process(
 def test_a_benchmark_model_of_no_rollouts_or_without_a_one_step_gp_is_refused(
     tmp_path: Path, own_tracking_store: str
 ) -> None:
-    from pipelines.tune_pid import load_registered_dynamics
+    from pipelines.flows.tune_pid import load_registered_dynamics
     from tests.conftest import store_with
 
     store = store_with(tmp_path / "store", "synthetic3")

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from pipelines.bench_plant_model import EXPERIMENT
 from pipelines.cli import app
+from pipelines.flows.bench_plant_model import EXPERIMENT
 from tests.pages import assert_self_contained
 
 runner = CliRunner()

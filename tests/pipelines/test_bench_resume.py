@@ -20,11 +20,11 @@ import pytest
 from mlflow.entities import Run
 from typer.testing import CliRunner
 
-from pipelines.bench_ddopg import bench_ddopg
-from pipelines.bench_pilco_pid import bench_pilco_pid
-from pipelines.bench_sysid import run_benchmark
 from pipelines.cli import app
-from pipelines.partial import partial_path
+from pipelines.flows.bench_ddopg import bench_ddopg
+from pipelines.flows.bench_pilco_pid import bench_pilco_pid
+from pipelines.flows.bench_sysid import run_benchmark
+from pipelines.flows.partial import partial_path
 from sysid.data import read_dataset, stored_sha256, write_dataset
 from sysid.data.store import dataset_dir
 from tests.conftest import REPO, store_with

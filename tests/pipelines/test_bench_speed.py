@@ -12,8 +12,8 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from pipelines.bench_speed import EXPERIMENT, time_steps
 from pipelines.cli import app
+from pipelines.flows.bench_speed import EXPERIMENT, time_steps
 from tests.conftest import store_with
 from tests.pages import assert_self_contained
 

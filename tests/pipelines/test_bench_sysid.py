@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import typer
 
-from pipelines.bench_sysid import bench_sysid, markdown_table, run_benchmark
 from pipelines.cli import parse_seeds
-from pipelines.training import train_and_evaluate
+from pipelines.flows.bench_sysid import bench_sysid, markdown_table, run_benchmark
+from pipelines.flows.training import train_and_evaluate
 from sysid.data import DataError, Dataset, Protocol, read_dataset, write_dataset
 from sysid.models import model_configuration
 from sysid.prssm import PRSSM
@@ -264,7 +264,7 @@ def test_a_dataset_without_test_data_is_refused_before_training(
     store = store_with(tmp_path / "store", "furnace")
     untested = Dataset("untested", (make_experiment(samples=40),), Protocol(2, 2))
     write_dataset(untested, store)
-    monkeypatch.setattr("pipelines.bench_sysid.train_and_evaluate", never)
+    monkeypatch.setattr("pipelines.flows.bench_sysid.train_and_evaluate", never)
     out = tmp_path / "b.json"
     with pytest.raises(DataError, match="dataset=untested: dataset 'untested' has no test data"):
         bench_sysid(["furnace", "untested"], ["arx"], [1], str(out), str(store))

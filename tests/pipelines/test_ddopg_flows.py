@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from pipelines.bench_ddopg import bench_ddopg, summarize
 from pipelines.cli import app
-from pipelines.ddopg_variants import ddopg_config, split_algorithms
-from pipelines.train_ddopg import load_registered, train_ddopg
+from pipelines.flows.bench_ddopg import bench_ddopg, summarize
+from pipelines.flows.ddopg_variants import ddopg_config, split_algorithms
+from pipelines.flows.train_ddopg import load_registered, train_ddopg
 from policies.ddopg import rollout
 from policies.environments import make_env
 from policies.learning_curve import LearningCurve

@@ -13,7 +13,7 @@ import plotly.graph_objects as go
 import plotly.offline
 import pytest
 
-from pipelines.figures import BASIC_BUNDLE, figure_html, prediction_figure, write_html
+from pipelines.reports.figures import BASIC_BUNDLE, figure_html, prediction_figure, write_html
 from sysid.evaluate import ExperimentPrediction
 from tests.conftest import REPO
 from tests.pages import assert_self_contained
@@ -38,7 +38,7 @@ def test_pages_hold_the_smallest_bundle_that_draws_them() -> None:
 
 def test_every_plotly_page_goes_through_figure_html() -> None:
     """plotly's own writers default to a CDN script (a blank panel offline)."""
-    own = REPO / "pipelines" / "figures.py"
+    own = REPO / "pipelines" / "reports" / "figures.py"
     sources = [p for d in ("pipelines", "sysid", "policies") for p in (REPO / d).rglob("*.py")]
     offenders = [
         str(p.relative_to(REPO))

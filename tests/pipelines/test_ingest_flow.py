@@ -14,8 +14,8 @@ from rich.console import Console
 from typer.testing import CliRunner
 
 from pipelines.cli import app
-from pipelines.ingest import IngestFailed, ingest
-from pipelines.tables import manifest_table
+from pipelines.flows.ingest import IngestFailed, ingest
+from pipelines.reports.tables import manifest_table
 from sysid.data import load_catalog, read_dataset, store
 from tests.conftest import CATALOG, RAW, snapshot, store_with
 from tests.sysid.data.test_catalog import EXPECTED

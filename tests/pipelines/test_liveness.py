@@ -14,7 +14,7 @@ from types import FrameType
 
 import pytest
 
-from pipelines.liveness import (
+from pipelines.tracking.liveness import (
     HOST_TAG,
     PID_TAG,
     STARTED_TAG,
@@ -22,14 +22,14 @@ from pipelines.liveness import (
     process_tags,
     tracked_run,
 )
-from pipelines.tracking import use_tracking_store
+from pipelines.tracking.store import use_tracking_store
 from tests.conftest import REPO
 
 CHILD = textwrap.dedent(
     """
     import time
-    from pipelines.liveness import tracked_run
-    from pipelines.tracking import use_tracking_store
+    from pipelines.tracking.liveness import tracked_run
+    from pipelines.tracking.store import use_tracking_store
 
     with tracked_run(experiment_id=use_tracking_store(), run_name="doomed") as run:
         print(run.info.run_id, flush=True)

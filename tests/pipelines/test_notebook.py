@@ -12,7 +12,7 @@ import pytest
 from jupyter_client.kernelspec import KernelSpecManager
 from nbclient import NotebookClient
 
-from pipelines.bench_sysid import run_benchmark
+from pipelines.flows.bench_sysid import run_benchmark
 from tests.conftest import REPO, store_with
 
 NOTEBOOK = REPO / "notebooks" / "compare_models.ipynb"

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import pytest
 
-from pipelines.tracking import EXPERIMENT
+from pipelines.tracking.store import EXPERIMENT
 from tests.conftest import REPO
 from tests.pipelines.test_tracking import command_lines, start_ui, wait_for_health
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import psutil
 import pytest
 
-from pipelines.prefect_server import ensure_prefect_api, read_state
+from pipelines.runtime.prefect_server import ensure_prefect_api, read_state
 from tests.conftest import free_port, snapshot, store_with
 
 DEFT = Path(sys.executable).parent / "deft"
@@ -55,7 +55,7 @@ def _wait_for(condition: Callable[[], bool], seconds: float, what: str) -> None:
 FINISH = """
 import atexit, sys, threading, time
 from concurrent.futures import ThreadPoolExecutor
-from pipelines.processes import finish
+from pipelines.runtime.processes import finish
 atexit.register(print, "atexit handler ran", flush=True)
 threading.Thread(target=lambda: (time.sleep(0.5), print("worker thread done"))).start()
 pool = ThreadPoolExecutor(1)  # kept: its idle worker waits for work until the exit hook

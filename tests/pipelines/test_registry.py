@@ -9,9 +9,9 @@ import sys
 import time
 from pathlib import Path
 
-from pipelines.bench_sysid import run_benchmark
-from pipelines.registry import CHAMPION, log_pyfunc, register
-from pipelines.training import train_and_evaluate
+from pipelines.flows.bench_sysid import run_benchmark
+from pipelines.flows.training import train_and_evaluate
+from pipelines.tracking.registry import CHAMPION, log_pyfunc, register
 from sysid.data import read_dataset
 from sysid.persistence import save_model
 from tests.conftest import REPO, store_with
@@ -27,7 +27,7 @@ TINY = {
 def test_champion_moves_only_to_a_lower_rmse(tmp_path: Path, own_tracking_store: str) -> None:
     import mlflow
 
-    from pipelines.tracking import use_tracking_store
+    from pipelines.tracking.store import use_tracking_store
 
     experiment = use_tracking_store()
     store = store_with(tmp_path / "store", "synthetic3")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from pipelines.bench_sysid import run_benchmark
-from pipelines.report import write_report
+from pipelines.flows.bench_sysid import run_benchmark
+from pipelines.reports.report import write_report
 from sysid.data import stored_sha256
 from tests.conftest import store_with
 from tests.pages import assert_pages_self_contained

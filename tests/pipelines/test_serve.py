@@ -17,7 +17,7 @@ from typing import Any
 import pytest
 import yaml
 
-from pipelines.deployments import ingest_watched_folder
+from pipelines.flows.deployments import ingest_watched_folder
 from sysid.data import DataError, list_datasets
 from tests.conftest import RAW, free_port
 

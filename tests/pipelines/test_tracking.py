@@ -18,7 +18,7 @@ import pytest
 from typer.testing import CliRunner
 
 from pipelines.cli import app
-from pipelines.tracking import (
+from pipelines.tracking.store import (
     TrackingError,
     artifact_root,
     check_tracking_store,

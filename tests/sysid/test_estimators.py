@@ -72,7 +72,7 @@ def _frames(store: Path, name: str) -> tuple[Dataset, pd.DataFrame, pd.DataFrame
 def test_each_estimator_scores_as_the_benchmark_job(
     tmp_path: Path, estimator: type[GPNARX], name: str, options: dict[str, int]
 ) -> None:
-    from pipelines.training import train_and_evaluate
+    from pipelines.flows.training import train_and_evaluate
 
     store = store_with(tmp_path / "store", "synthetic3")
     dataset, train_frame, test_frame = _frames(store, "synthetic3")

@@ -1,0 +1,5 @@
+"""``python -m pipelines.cli``: the ``deft`` script."""
+
+from pipelines.cli import main
+
+main()
