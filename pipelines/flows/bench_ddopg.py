@@ -19,10 +19,9 @@ from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 from prefect.task_runners import ThreadPoolTaskRunner
 
+from pipelines.flows.benchmark import publish, run_jobs
 from pipelines.flows.ddopg_variants import check_algorithms, ddopg_config
 from pipelines.flows.partial import resumable_run
-from pipelines.reports.figures import figure_html, write_html
-from pipelines.runtime.files import write_text
 from pipelines.tracking.liveness import mark_stale_runs, tracked_run
 from pipelines.tracking.store import git_commit, use_tracking_store
 from policies.ddopg import Ddopg
@@ -241,6 +240,22 @@ def markdown_table(summary: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _job_line(record: dict[str, Any]) -> str:
+    """What a finished job printed: its final evaluation return, when it reached the success
+    return (cartpole), and its time."""
+    row = record["row"]
+    threshold, reached = SUCCESS_RETURN.get(row["env"]), row["eval_steps_to_95"]
+    when = (
+        "" if threshold is None
+        else f", did not reach {threshold:g}" if reached is None
+        else f", reached {threshold:g} after {reached} steps"
+    )  # fmt: skip
+    return (
+        f"evaluation return {row['eval_final_return']:.1f} (training episodes "
+        f"{row['final_return']:.1f}){when}; {row['seconds']:.0f} s"
+    )
+
+
 def _record_job(experiment: str, parent_run_id: str, job: dict[str, Any]) -> str:
     """One (env, algorithm, seed) as a nested run with its learning curve; its id."""
     import mlflow
@@ -299,7 +314,6 @@ def bench_ddopg(
     experiment = use_tracking_store("deft-policies")
     mark_stale_runs()
     grid = [(e, a, s) for e in envs for a in algorithms for s in seeds]
-    records: list[dict[str, Any]] = []
     with resumable_run(
         out, config, ("env", "algo", "seed"), resume=resume,
         experiment_id=experiment, run_name=f"bench-ddopg-{out.stem}",
@@ -308,15 +322,13 @@ def bench_ddopg(
             {"envs": ",".join(envs), "algorithms": ",".join(algorithms),
              "seeds": json.dumps(seeds), "steps": steps, "git_commit": git_commit()}
         )  # fmt: skip
-        futures = {key: train_job.submit(*key, steps) for key in grid if key not in bench.done}
-        for key in grid:
-            if key in bench.done:
-                records.append(bench.done[key])
-                continue
-            job = futures[key].result()
-            record = job | {"run_id": _record_job(experiment, bench.parent.info.run_id, job)}
-            bench.append(record)
-            records.append(record)
+        records = run_jobs(
+            bench, grid,
+            lambda key, _, __: train_job.submit(*key, steps),
+            lambda _, job: job | {"run_id": _record_job(experiment, bench.parent.info.run_id, job)},
+            describe=lambda key: f"{key[0]} / {key[1]} / seed {key[2]}",
+            outcome=_job_line,
+        )  # fmt: skip
         rows = [r["row"] | {"run_id": r["run_id"]} for r in records]
         summary = summarize(rows)
         result = {
@@ -331,16 +343,8 @@ def bench_ddopg(
             ],
             "config": config,
         }
-        figure_dir = out.parent / f"{out.stem}-figures"
         figures = {f"{e}.html": curve_figure(e, records, steps) for e in envs} | {
             f"{e}-training.html": curve_figure(e, records, steps, "curve") for e in envs
         }
-        for name, figure in figures.items():
-            write_html(figure, figure_dir / name)
-        write_text(out, json.dumps(result, indent=2))
-        write_text(out.with_suffix(".md"), markdown_table(summary))
-        mlflow.log_artifact(str(out))
-        mlflow.log_artifact(str(out.with_suffix(".md")))
-        for name, figure in figures.items():
-            mlflow.log_text(figure_html(figure), f"figures/{name}")
+        publish(out, result, {".md": markdown_table(summary)}, figures)
     return result

@@ -18,12 +18,12 @@ import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
+from prefect.futures import PrefectFuture
 from prefect.task_runners import ThreadPoolTaskRunner
 
+from pipelines.flows.benchmark import publish, run_jobs
 from pipelines.flows.partial import resumable_run
 from pipelines.flows.runners import Runner, task_runner
-from pipelines.reports.figures import figure_html, write_html
-from pipelines.runtime.files import write_text
 from pipelines.tracking.liveness import mark_stale_runs, tracked_run
 from pipelines.tracking.policy_registry import dynamics_layout, register_iteration
 from pipelines.tracking.store import git_commit, log_dataset_input, use_tracking_store
@@ -315,6 +315,16 @@ def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def _job_line(record: dict[str, Any]) -> str:
+    """What a finished job printed: success, the rollouts and plant seconds it used."""
+    row = record["row"]
+    return (
+        f"{'succeeded' if row['success'] else 'did not succeed'} after {row['rollouts']} "
+        f"rollouts, {row['interaction_seconds']:.1f} s on the plant; final cost "
+        f"{row['final_cost']:.3g}"
+    )
+
+
 def _record_job(
     plant: str, experiment: str, parent_run_id: str, job: dict[str, Any], store: str
 ) -> str:
@@ -377,31 +387,28 @@ def bench_pilco_pid(
         # Bayesian optimization gets PILCO-PID's budget on the same seed: it is submitted
         # once that seed's PILCO-PID job is recorded (every PILCO-PID job is submitted first)
         order = sorted(grid, key=lambda k: k[0] != "pilco-pid")
-        futures = {
-            key: tune_job.submit(plant, *key, store, max_iterations)
-            for key in order
-            if key not in bench.done
-            and not (key[0] == "bayes-opt" and ("pilco-pid", key[1]) in grid)
-        }
 
-        def submit_paired(seed: int, pilco: dict[str, Any]) -> None:
-            key = ("bayes-opt", seed)
-            if key in grid and key not in bench.done:
+        def submit(
+            key: tuple[str, int], done: dict[tuple[str, int], dict[str, Any]], _: str
+        ) -> PrefectFuture[dict[str, Any]] | None:
+            method, seed = key
+            if method == "bayes-opt" and ("pilco-pid", seed) in grid:
+                pilco = done.get(("pilco-pid", seed))
+                if pilco is None:
+                    return None
                 budget = (pilco["row"]["rollouts"], pilco["row"]["interaction_seconds"])
-                futures[key] = tune_job.submit(plant, *key, store, max_iterations, budget)
+                return tune_job.submit(plant, method, seed, store, max_iterations, budget)
+            return tune_job.submit(plant, method, seed, store, max_iterations)
 
-        done: dict[tuple[str, int], dict[str, Any]] = {}
-        for key in order:
-            if key in bench.done:
-                done[key] = bench.done[key]
-            else:
-                job = futures[key].result()
-                run_id = _record_job(plant, experiment, bench.parent.info.run_id, job, store)
-                done[key] = {k: v for k, v in job.items() if k != "hand_over"} | {"run_id": run_id}
-                bench.append(done[key])
-            if key[0] == "pilco-pid":
-                submit_paired(key[1], done[key])
-        records = [done[key] for key in grid]
+        def record(_: tuple[str, int], job: dict[str, Any]) -> dict[str, Any]:
+            run_id = _record_job(plant, experiment, bench.parent.info.run_id, job, store)
+            return {k: v for k, v in job.items() if k != "hand_over"} | {"run_id": run_id}
+
+        in_order = run_jobs(
+            bench, order, submit, record,
+            describe=lambda key: f"{key[0]} / seed {key[1]}", outcome=_job_line,
+        )  # fmt: skip
+        records = [in_order[order.index(key)] for key in grid]
         rows = [r["row"] | {"run_id": r["run_id"]} for r in records]
         result = {
             "rows": rows,
@@ -409,21 +416,12 @@ def bench_pilco_pid(
             "curves": [r["curve"] for r in records],
             "config": config,
         }
-        figure_dir = out.parent / f"{out.stem}-figures"
         outputs = [s.name for s in make_plant(plant).outputs]
         figures = {"cost.html": cost_figure(records)}
         pilco = [r for r in records if r["row"]["method"] == "pilco-pid" and r["bands"]]
         if pilco:
             figures["prediction.html"] = band_figure(pilco[0], outputs)
-        for name, figure in figures.items():
-            write_html(figure, figure_dir / name)
-        write_text(out, json.dumps(result, indent=2))
-        mlflow.log_artifact(str(out))
-        for (
-            name,
-            figure,
-        ) in figures.items():  # self-contained: they render offline in MLflow's viewer
-            mlflow.log_text(figure_html(figure), f"figures/{name}")
+        publish(out, result, figures=figures)
     return result
 
 

@@ -6,7 +6,6 @@ figure and one MLflow run.
 from __future__ import annotations
 
 import dataclasses
-import json
 import statistics
 from pathlib import Path
 from typing import Any
@@ -16,8 +15,8 @@ from rich.progress import Progress
 from rich.table import Table
 
 from pipelines.flows.bench_speed import machine_facts
-from pipelines.reports.figures import write_html
-from pipelines.runtime.files import write_text
+from pipelines.flows.benchmark import publish
+from pipelines.reports.figures import figure_html
 from pipelines.tracking.liveness import mark_stale_runs, tracked_run
 from pipelines.tracking.store import use_tracking_store
 from policies.model_check import TEST_SEED_OFFSET, prediction_errors
@@ -116,8 +115,5 @@ def bench_plant_model(plants: list[str], seeds: list[int], out_json: Path) -> di
                 f"{entry['plant']}/{key}": value["mean"]
                 for key, value in entry.items() if isinstance(value, dict)
             })  # fmt: skip
-        write_text(out_json, json.dumps(result, indent=2))
-        html = write_html(errors_figure(result["summary"]), out_json.with_suffix(".html"))
-        for path in (out_json, html):
-            mlflow.log_artifact(str(path))
+        publish(out_json, result, {".html": figure_html(errors_figure(result["summary"]))})
     return result

@@ -27,7 +27,6 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import itertools
-import json
 import os
 import platform
 import socket
@@ -43,8 +42,8 @@ import torch
 from rich.progress import Progress
 from rich.table import Table
 
-from pipelines.reports.figures import write_html
-from pipelines.runtime.files import write_text
+from pipelines.flows.benchmark import publish
+from pipelines.reports.figures import figure_html
 from pipelines.tracking.liveness import mark_stale_runs, tracked_run
 from pipelines.tracking.store import git_commit, use_tracking_store
 from sysid.data import read_dataset
@@ -360,8 +359,5 @@ def bench_speed(names: list[str], repeats: int, store: Path, out_json: Path) -> 
             {f"{r['name']}/threads{r['threads']}/seconds_per_1000": r["seconds_per_1000"]
              for r in result["rows"]}
         )  # fmt: skip
-        write_text(out_json, json.dumps(result, indent=2))
-        html = write_html(speed_figure(result["rows"]), out_json.with_suffix(".html"))
-        for path in (out_json, html):
-            mlflow.log_artifact(str(path))
+        publish(out_json, result, {".html": figure_html(speed_figure(result["rows"]))})
     return result

@@ -19,15 +19,15 @@ import numpy as np
 import pandas as pd
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
+from prefect.futures import PrefectFuture
 from prefect.task_runners import ThreadPoolTaskRunner
-from rich.progress import Progress, TimeElapsedColumn
 
+from pipelines.flows.benchmark import LiveStatus, publish, run_jobs
 from pipelines.flows.partial import resumable_run
 from pipelines.flows.preflight import require_test_data
 from pipelines.flows.runners import Runner, task_runner
 from pipelines.flows.training import BenchmarkRow, TrainingResult, train_and_evaluate
 from pipelines.reports.figures import dataset_units, prediction_figure, write_html
-from pipelines.runtime.files import write_text
 from pipelines.tracking.liveness import mark_stale_runs
 from pipelines.tracking.runs import record_training
 from pipelines.tracking.store import git_commit, use_tracking_store
@@ -36,10 +36,15 @@ from sysid.data import Dataset, read_dataset, stored_sha256
 
 @task(task_run_name="train-{dataset.name}-{model_name}-seed{seed}", cache_policy=NO_CACHE)
 def train_job(
-    dataset: Dataset, model_name: str, seed: int, options: dict[str, Any] | None
+    dataset: Dataset,
+    model_name: str,
+    seed: int,
+    options: dict[str, Any] | None,
+    live: str | None = None,
 ) -> TrainingResult:
-    """One (dataset, model, seed) job; see :func:`pipelines.flows.training.train_and_evaluate`."""
-    return train_and_evaluate(dataset, model_name, seed, options)
+    """One (dataset, model, seed) job; see :func:`pipelines.flows.training.train_and_evaluate`.
+    Its training steps go to the status file ``live`` (:class:`LiveStatus`)."""
+    return train_and_evaluate(dataset, model_name, seed, options, on_step=LiveStatus(live))
 
 
 def summarize(rows: list[BenchmarkRow]) -> list[dict[str, Any]]:
@@ -245,64 +250,51 @@ def bench_sysid(
     mark_stale_runs()
     commit = git_commit()
     figure_dir = out.parent / f"{out.stem}-figures"
-    grid = [(d, m, s) for d in loaded for m in models for s in seeds]
-    records: list[dict[str, Any]] = []
+    by_name = {d.name: d for d in loaded}
+    grid = [(d.name, m, s) for d in loaded for m in models for s in seeds]
     with resumable_run(
         out, identity, ("dataset", "model", "seed"), resume=resume,
         experiment_id=experiment_id, run_name=f"bench-{out.stem}",
     ) as bench:  # fmt: skip
-        parent, done = bench.parent, bench.done
         mlflow.log_params({k: json.dumps(v) for k, v in config.items()} | {"git_commit": commit})
-        futures = {
-            (d.name, m, s): train_job.submit(d, m, s, (options or {}).get(m))
-            for d, m, s in grid
-            if (d.name, m, s) not in done
-        }
-        with Progress(*Progress.get_default_columns(), TimeElapsedColumn()) as progress:
-            bar = progress.add_task("benchmark", total=len(grid))
-            for number, (dataset, model, seed) in enumerate(grid, start=1):
-                key = (dataset.name, model, seed)
-                job = f"job {number}/{len(grid)}: {dataset.name} / {model} / seed {seed}"
-                if key in done:
-                    records.append(done[key])
-                    progress.console.print(f"{job}: done before (partial file)", highlight=False)
-                    progress.update(bar, advance=1)
-                    continue
-                progress.update(bar, description=f"{job}: training")
-                result = futures[key].result()
-                units = dataset_units(dataset)
-                recorded = record_training(
-                    result, digests[dataset.name], commit, experiment_id,
-                    parent_run_id=parent.info.run_id, store=Path(store), figure_units=units,
-                )  # fmt: skip
-                if seed == seeds[0] and result.predictions is not None:
-                    title = (
-                        f"{dataset.name}: {model} free simulation (seed {seed}), "
-                        f"RMSE {result.row.rmse:.4g}"
-                    )
-                    outputs = [c.column for c in dataset.outputs]
-                    figure = prediction_figure(title, result.predictions, outputs, **units)
-                    write_html(figure, figure_dir / f"{dataset.name}-{model}.html")
-                record = {
-                    "row": asdict(result.row), "run_id": recorded.run_id,
-                    "registered_model": recorded.registered_model,
-                    "registered_version": recorded.version,
-                }  # fmt: skip
-                bench.append(record)
-                records.append(record)
-                progress.console.print(
-                    f"{job}: {_job_line(result.row)}", highlight=False, soft_wrap=True
+
+        def submit(
+            key: tuple[str, str, int], _: object, live: str
+        ) -> PrefectFuture[TrainingResult]:
+            dataset, model, seed = by_name[key[0]], key[1], key[2]
+            return train_job.submit(dataset, model, seed, (options or {}).get(model), live)
+
+        def record(key: tuple[str, str, int], result: TrainingResult) -> dict[str, Any]:
+            dataset, model, seed = by_name[key[0]], key[1], key[2]
+            units = dataset_units(dataset)
+            recorded = record_training(
+                result, digests[dataset.name], commit, experiment_id,
+                parent_run_id=bench.parent.info.run_id, store=Path(store), figure_units=units,
+            )  # fmt: skip
+            if seed == seeds[0] and result.predictions is not None:
+                title = (
+                    f"{dataset.name}: {model} free simulation (seed {seed}), "
+                    f"RMSE {result.row.rmse:.4g}"
                 )
-                progress.update(bar, advance=1)
+                outputs = [c.column for c in dataset.outputs]
+                figure = prediction_figure(title, result.predictions, outputs, **units)
+                write_html(figure, figure_dir / f"{dataset.name}-{model}.html")
+            return {
+                "row": asdict(result.row), "run_id": recorded.run_id,
+                "registered_model": recorded.registered_model,
+                "registered_version": recorded.version,
+            }  # fmt: skip
+
+        records = run_jobs(
+            bench, grid, submit, record,
+            describe=lambda key: f"{key[0]} / {key[1]} / seed {key[2]}",
+            outcome=lambda r: _job_line(BenchmarkRow(**r["row"])),
+        )  # fmt: skip
         summary = summarize([BenchmarkRow(**r["row"]) for r in records])
         rows = [r["row"] | {k: v for k, v in r.items() if k != "row"} for r in records]
         result_json = {"rows": rows, "summary": summary, "config": config}
-        out.parent.mkdir(parents=True, exist_ok=True)
-        write_text(out, json.dumps(result_json, indent=2))
-        write_text(out.with_suffix(".md"), benchmark_markdown(summary))
-        write_text(out.with_suffix(".html"), comparison_html(summary))
-        for path in (out, out.with_suffix(".md"), out.with_suffix(".html")):
-            mlflow.log_artifact(str(path))
+        pages = {".md": benchmark_markdown(summary), ".html": comparison_html(summary)}
+        publish(out, result_json, pages)
         mean_rmse = [s["rmse_mean"] for s in summary if s["rmse_mean"] is not None]
         if mean_rmse:
             mlflow.log_metric("mean_rmse", float(np.mean(mean_rmse)))

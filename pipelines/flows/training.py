@@ -21,6 +21,7 @@ from sysid.evaluate import (
     predict_test,
     training_recordings,
 )
+from sysid.gp.sparse import Callback
 from sysid.models import model_configuration
 from sysid.persistence import ModelSpec, TrainedModel
 from sysid.reproducible import one_torch_thread, seeded
@@ -83,23 +84,32 @@ class TrainingResult:
 
 
 def train_and_evaluate(
-    dataset: Dataset, model_name: str, seed: int, options: dict[str, Any] | None = None
+    dataset: Dataset,
+    model_name: str,
+    seed: int,
+    options: dict[str, Any] | None = None,
+    on_step: Callback | None = None,
 ) -> TrainingResult:
     """Train one model on the training split and evaluate it on the test split.
 
     Runs on one torch thread (:func:`sysid.reproducible.one_torch_thread`), so results are
-    identical whether the grid runs sequentially, in parallel or on Dask.
+    identical whether the grid runs sequentially, in parallel or on Dask. ``on_step(step,
+    metrics)`` sees every training step the model reports (its learning curve).
 
     Raises:
         ValueError: for an unknown model or option, or test experiments shorter than the
             model's history (before training starts).
     """
     with one_torch_thread(), seeded(seed):
-        return _train_and_evaluate(dataset, model_name, seed, options)
+        return _train_and_evaluate(dataset, model_name, seed, options, on_step)
 
 
 def _train_and_evaluate(
-    dataset: Dataset, model_name: str, seed: int, options: dict[str, Any] | None
+    dataset: Dataset,
+    model_name: str,
+    seed: int,
+    options: dict[str, Any] | None,
+    on_step: Callback | None,
 ) -> TrainingResult:
     started = time.time()
     spec = ModelSpec.for_dataset(dataset, model_name, seed, options)
@@ -111,8 +121,14 @@ def _train_and_evaluate(
     recordings = training_recordings(dataset)
     check_test_history(dataset, model.lag)
     curve: list[tuple[int, dict[str, float]]] = []
+
+    def step_done(step: int, values: dict[str, float]) -> None:
+        curve.append((step, values))
+        if on_step is not None:
+            on_step(step, values)
+
     start = time.perf_counter()
-    iterations = len(model.fit(recordings, callback=lambda step, m: curve.append((step, m))))
+    iterations = len(model.fit(recordings, callback=step_done))
     train_seconds = time.perf_counter() - start
     speed = 1000 * train_seconds / iterations if iterations else None
     start = time.perf_counter()

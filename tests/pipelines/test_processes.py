@@ -121,8 +121,11 @@ def long_benchmark(tmp_path: Path, own_tracking_store: str) -> Iterator[subproce
     )  # fmt: skip
 
     def training() -> bool:  # a Dask worker process is up and busy
-        workers = [p for p in _descendants(bench.pid) if "spawn_main" in " ".join(p.cmdline())]
-        return any(w.cpu_percent(0.5) > 50 for w in workers)
+        try:
+            workers = [p for p in _descendants(bench.pid) if "spawn_main" in " ".join(p.cmdline())]
+            return any(w.cpu_percent(0.5) > 50 for w in workers)
+        except psutil.NoSuchProcess:  # a helper process ended while it was looked at
+            return False
 
     _wait_for(training, 180, "a busy Dask worker")
     try:

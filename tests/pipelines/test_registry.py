@@ -9,9 +9,11 @@ import sys
 import time
 from pathlib import Path
 
+import pandas as pd
+
 from pipelines.flows.bench_sysid import run_benchmark
 from pipelines.flows.training import train_and_evaluate
-from pipelines.tracking.registry import CHAMPION, log_pyfunc, register
+from pipelines.tracking.registry import CHAMPION, DeftModel, log_pyfunc, register
 from sysid.data import read_dataset
 from sysid.persistence import save_model
 from tests.conftest import REPO, store_with
@@ -43,6 +45,42 @@ def test_champion_moves_only_to_a_lower_rmse(tmp_path: Path, own_tracking_store:
     assert register(uri, "m", None, run_id) == ("5", False)  # diverged: never champion
     champion = mlflow.MlflowClient().get_model_version_by_alias("m", CHAMPION)
     assert str(champion.version) == "4" and champion.tags["rmse"] == "0.4"
+
+
+def test_a_model_logged_before_the_subpackages_still_loads(
+    tmp_path: Path, own_tracking_store: str
+) -> None:
+    """Logged models hold a copy of their code file; copies logged before ``pipelines/`` had
+    subpackages import ``pipelines.registry``."""
+    import mlflow
+
+    from pipelines.tracking import registry
+    from pipelines.tracking.store import use_tracking_store
+
+    old_code = tmp_path / "pyfunc_model.py"
+    old_code.write_text(
+        "from mlflow.models import set_model\n\n"
+        "from pipelines.registry import DeftModel\n\n"
+        "set_model(DeftModel())\n"
+    )
+    experiment = use_tracking_store()
+    store = store_with(tmp_path / "store", "synthetic3")
+    dataset = read_dataset(store, "synthetic3")
+    result = train_and_evaluate(dataset, "arx", 1)
+    folder = save_model(result.trained_model(), tmp_path / "model")
+    with mlflow.start_run(experiment_id=experiment):
+        uris = [log_pyfunc(folder, result.spec, "now")]
+        registry.PYFUNC_CODE, current = old_code, registry.PYFUNC_CODE
+        try:
+            uris.append(log_pyfunc(folder, result.spec, "before"))
+        finally:
+            registry.PYFUNC_CODE = current
+    now, before = (mlflow.pyfunc.load_model(uri) for uri in uris)
+    test = dataset.split("test")[0]
+    frame = pd.DataFrame(test.u, columns=[c.column for c in dataset.inputs])
+    frame[[c.column for c in dataset.outputs]] = test.y
+    assert isinstance(before.unwrap_python_model(), DeftModel)
+    pd.testing.assert_frame_equal(before.predict(frame), now.predict(frame))
 
 
 def test_runs_record_everything_and_champions_reload_in_a_fresh_process(
