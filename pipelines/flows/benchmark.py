@@ -20,6 +20,7 @@ from typing import Any, TypeVar
 
 import plotly.graph_objects as go
 from prefect.futures import PrefectFuture
+from rich.console import Console
 from rich.progress import Progress, TimeElapsedColumn
 
 from pipelines.flows.partial import Resumable
@@ -77,6 +78,7 @@ def run_jobs(
     *,
     describe: Callable[[Key], str],
     outcome: Callable[[Record], str],
+    console: Console | None = None,
 ) -> list[Record]:
     """Every job of ``grid``, in its order, as a record.
 
@@ -90,7 +92,7 @@ def run_jobs(
 
     Progress: a bar with the elapsed time that shows the awaited job, its seconds and its
     latest step, and one line per finished job, ``job n/N: <describe(key)>:
-    <outcome(record)>``.
+    <outcome(record)>``, on ``console`` (rich's default: the terminal).
 
     Raises:
         RuntimeError: a job waits on one that comes after it in ``grid``.
@@ -110,7 +112,8 @@ def run_jobs(
     records = []
     try:
         submit_ready()
-        with Progress(*Progress.get_default_columns(), TimeElapsedColumn()) as progress:
+        columns = (*Progress.get_default_columns(), TimeElapsedColumn())
+        with Progress(*columns, console=console) as progress:
             bar = progress.add_task("benchmark", total=len(grid))
             for number, key in enumerate(grid, start=1):
                 job = f"job {number}/{len(grid)}: {describe(key)}"
