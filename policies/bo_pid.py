@@ -19,6 +19,7 @@ from policies.pilco_pid import (
     succeeded,
 )
 from policies.plants.base import Plant, Rollout, run_episode
+from sysid.reproducible import generators_restored
 
 F64 = torch.float64
 
@@ -49,6 +50,8 @@ class BayesOptResult:
         return None
 
 
+# it seeds torch's global generator: the caller's state is put back
+@generators_restored()
 def tune_by_bayesian_optimization(
     plant: Plant,
     config: PilcoPidConfig,

@@ -16,6 +16,7 @@ from stable_baselines3.common.monitor import Monitor
 
 from policies.evaluation import Act, Evaluator
 from policies.learning_curve import LearningCurve
+from sysid.reproducible import generators_restored
 
 Callback = Callable[[int, dict[str, float]], None]
 
@@ -56,6 +57,8 @@ class _EpisodeRecorder(BaseCallback):
         return True
 
 
+# it seeds torch's global generator (SB3 also numpy's and random's): the caller's are put back
+@generators_restored()
 def train_ppo(
     env: gym.Env[Any, Any],
     seed: int,

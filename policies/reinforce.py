@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from policies.evaluation import Act, Evaluator
 from policies.learning_curve import LearningCurve
+from sysid.reproducible import generators_restored
 
 Callback = Callable[[int, dict[str, float]], None]
 
@@ -92,6 +93,8 @@ class GaussianMlpPolicy(nn.Module):
         return torch.distributions.Normal(self.mean(states), self.log_std.exp())
 
 
+# it seeds torch's global generator: the caller's state is put back
+@generators_restored()
 def train_reinforce(
     env: gym.Env[Any, Any],
     seed: int,

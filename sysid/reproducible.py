@@ -10,18 +10,29 @@ import torch
 
 
 @contextmanager
-def seeded(seed: int) -> Iterator[None]:
-    """Seed torch, numpy and ``random`` (as ``pyro.set_rng_seed``) for the block, then put
-    back the states they had: a fit draws the same numbers whatever ran before it, and code
+def generators_restored() -> Iterator[None]:
+    """Put back the states of torch's, numpy's and ``random``'s global generators when the
+    block ends: code inside may seed them (a library that takes only a seed does), and code
     after it draws what it would have drawn without it."""
     import pyro.util
 
     saved = pyro.util.get_rng_state()
-    pyro.util.set_rng_seed(seed)
     try:
         yield
     finally:
         pyro.util.set_rng_state(saved)
+
+
+@contextmanager
+def seeded(seed: int) -> Iterator[None]:
+    """Seed torch, numpy and ``random`` (as ``pyro.set_rng_seed``) for the block, then put
+    back the states they had (:func:`generators_restored`): a fit draws the same numbers
+    whatever ran before it."""
+    import pyro.util
+
+    with generators_restored():
+        pyro.util.set_rng_seed(seed)
+        yield
 
 
 @contextmanager
