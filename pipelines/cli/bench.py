@@ -268,7 +268,11 @@ def bench_ddopg_command(
         str, typer.Option(help="Comma-separated: cartpole, mountaincar, swimmer, cartpole-lag.")
     ] = "cartpole",
     algos: Annotated[
-        str, typer.Option(help="Comma-separated: ddopg, reinforce, ppo, ddopg\\[key=value,...].")
+        str,
+        typer.Option(
+            help="Comma-separated: ddopg, reinforce, ppo, trpo, ppo\\[tuned], trpo\\[tuned], "
+            "ddopg\\[key=value,...], ppo\\[key=value,...], trpo\\[key=value,...]."
+        ),
     ] = "ddopg,reinforce,ppo",
     seeds: Annotated[
         str, typer.Option(help="A count N (the first N thesis seeds) or a list '404,931'.")
@@ -302,14 +306,15 @@ def bench_ddopg_command(
     try:
         for name in env_list:
             make_env(name)
-        check_algorithms(algo_list)
+        check_algorithms(algo_list, env_list)
     except ValueError as error:
         raise typer.BadParameter(str(error)) from error
     if steps < 1:
         raise typer.BadParameter(f"--steps must be positive, got {steps}")
     check_tracking()
     use_prefect()
-    from pipelines.flows.bench_ddopg import bench_ddopg  # Prefect after its API is known
+    # Prefect after its API is known
+    from pipelines.flows.bench_ddopg import bench_ddopg, ratio_lines
 
     try:
         result = bench_ddopg(
@@ -336,4 +341,6 @@ def bench_ddopg_command(
             f"(training episodes {entry['final_return_mean']:.1f}){extra}",
             highlight=False,
         )
+    if lines := ratio_lines(result["summary"]).strip():
+        console.print(lines, highlight=False, soft_wrap=True)
     console.print(f"wrote {json_path}, its .md and figures; runs in MLflow", soft_wrap=True)

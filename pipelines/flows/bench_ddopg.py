@@ -20,7 +20,13 @@ from prefect.cache_policies import NO_CACHE
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from pipelines.flows.benchmark import publish, run_jobs
-from pipelines.flows.ddopg_variants import check_algorithms, ddopg_config
+from pipelines.flows.ddopg_variants import (
+    SB3,
+    base_algorithm,
+    check_algorithms,
+    ddopg_config,
+    sb3_config,
+)
 from pipelines.flows.partial import resumable_run
 from pipelines.tracking.liveness import mark_stale_runs, tracked_run
 from pipelines.tracking.store import git_commit, use_tracking_store
@@ -28,8 +34,8 @@ from policies.ddopg import Ddopg
 from policies.environments import horizon_of, make_env
 from policies.evaluation import Evaluator, default_protocol
 from policies.learning_curve import LearningCurve
-from policies.ppo_baseline import train_ppo
 from policies.reinforce import train_reinforce
+from policies.sb3_baseline import train_sb3
 from sysid.reproducible import one_torch_thread
 
 SUCCESS_RETURN = {"cartpole": 95.0}
@@ -61,6 +67,9 @@ class PolicyGradientRow:
     """Mean evaluation return of the final policy."""
     eval_steps_to_95: int | None = None
     """Cartpole: training steps at the first evaluation whose mean return reached 95."""
+    eval_mean_return: float = float("nan")
+    """Mean over the evaluation curve (the accumulated average return the thesis tunes its
+    baselines' settings for)."""
 
 
 def train(
@@ -70,14 +79,14 @@ def train(
     torch thread (runs are small; one thread each keeps parallel runs fair): the training
     episodes' curve and the evaluation curve (:func:`policies.evaluation.default_protocol`)."""
     with one_torch_thread():
-        env = make_env(env_name)
         evaluator = Evaluator(env_name, default_protocol(env_name))
-        if algorithm == "ppo":
-            curve = train_ppo(env, seed, steps, evaluator=evaluator)
+        if base_algorithm(algorithm) in SB3:
+            config = sb3_config(algorithm, env_name)
+            curve = train_sb3(lambda: make_env(env_name), config, seed, steps, evaluator=evaluator)
         elif algorithm == "reinforce":
-            curve = train_reinforce(env, seed, steps, evaluator=evaluator)
+            curve = train_reinforce(make_env(env_name), seed, steps, evaluator=evaluator)
         else:
-            agent = Ddopg.fresh(env, ddopg_config(algorithm, env_name), seed)
+            agent = Ddopg.fresh(make_env(env_name), ddopg_config(algorithm, env_name), seed)
             curve = agent.train(steps, evaluator=evaluator)
         return curve, evaluator.curve
 
@@ -99,6 +108,7 @@ def train_job(env_name: str, algorithm: str, seed: int, steps: int) -> dict[str,
         seconds=time.perf_counter() - start,
         eval_first_return=evaluations.returns[0],
         eval_final_return=evaluations.returns[-1],
+        eval_mean_return=float(np.mean(evaluations.returns)),
         eval_steps_to_95=(
             evaluations.steps_to(threshold, window=1) if threshold is not None else None
         ),
@@ -126,6 +136,10 @@ def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             finals = [r[f"{prefix}final_return"] for r in group]
             entry[f"{prefix}final_return_mean"] = float(np.mean(finals))
             entry[f"{prefix}final_return_std"] = float(np.std(finals))
+            if prefix == "eval_" and all("eval_mean_return" in r for r in group):
+                means = [r["eval_mean_return"] for r in group]
+                entry["eval_mean_return_mean"] = float(np.mean(means))
+                entry["eval_mean_return_std"] = float(np.std(means))
             if key[0] in SUCCESS_RETURN:
                 entry |= _steps_to_success(group, prefix, SUCCESS_RETURN[key[0]])
         out.append(entry)
@@ -206,6 +220,35 @@ def log_curve(run_id: str, curve: dict[str, list[Any]], name: str = "episode_ret
     client = mlflow.MlflowClient()
     for start in range(0, len(metrics), 1000):  # MLflow's limit per batch
         client.log_batch(run_id, metrics=metrics[start : start + 1000])
+
+
+def ratios(summary: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per environment with a success return: DD-OPG's median evaluation steps to it over the
+    best tuned baseline's (``<algo>[tuned]`` with the lowest median), where both ran."""
+    out = []
+    for env in dict.fromkeys(s["env"] for s in summary):
+        here = {s["algo"]: s for s in summary if s["env"] == env}
+        tuned = [s for a, s in here.items() if a.endswith("[tuned]")]
+        if "ddopg" not in here or not tuned or "eval_steps_to_95_median" not in here["ddopg"]:
+            continue
+        best = min(tuned, key=lambda s: s["eval_steps_to_95_median"])
+        out.append({
+            "env": env, "baseline": best["algo"],
+            "ddopg_median": here["ddopg"]["eval_steps_to_95_median"],
+            "baseline_median": best["eval_steps_to_95_median"],
+            "ratio": here["ddopg"]["eval_steps_to_95_median"] / best["eval_steps_to_95_median"],
+        })  # fmt: skip
+    return out
+
+
+def ratio_lines(summary: list[dict[str, Any]]) -> str:
+    """:func:`ratios` as sentences (the thesis' goal: at most one fifth)."""
+    return "".join(
+        f"\n{r['env']}: DD-OPG's median evaluation steps to 95 over the best tuned baseline's "
+        f"({r['baseline']}): {r['ddopg_median']:.0f} / {r['baseline_median']:.0f} = "
+        f"{r['ratio']:.2f} (the thesis' goal: at most 0.2).\n"
+        for r in ratios(summary)
+    )
 
 
 def markdown_table(summary: list[dict[str, Any]]) -> str:
@@ -296,7 +339,7 @@ def bench_ddopg(
 
     for name in envs:
         make_env(name)  # unknown names and bad action spaces fail before any work
-    check_algorithms(algorithms)
+    check_algorithms(algorithms, envs)
     if steps < 1:
         raise ValueError(f"the step budget must be positive, got {steps}")
     out = Path(out_json)
@@ -309,6 +352,12 @@ def bench_ddopg(
             for e in envs
             for a in algorithms
             if a.startswith("ddopg")
+        },
+        "sb3": {
+            f"{e}/{a}": asdict(sb3_config(a, e))
+            for e in envs
+            for a in algorithms
+            if base_algorithm(a) in SB3
         },
     }  # fmt: skip
     experiment = use_tracking_store("deft-policies")
@@ -341,10 +390,11 @@ def bench_ddopg(
                 r["evaluations"] | {k: r["row"][k] for k in ("env", "algo", "seed")}
                 for r in records
             ],
+            "ratios": ratios(summary),
             "config": config,
         }
         figures = {f"{e}.html": curve_figure(e, records, steps) for e in envs} | {
             f"{e}-training.html": curve_figure(e, records, steps, "curve") for e in envs
         }
-        publish(out, result, {".md": markdown_table(summary)}, figures)
+        publish(out, result, {".md": markdown_table(summary) + ratio_lines(summary)}, figures)
     return result

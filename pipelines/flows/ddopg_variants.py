@@ -1,8 +1,11 @@
-"""The policy-gradient benchmark's algorithm names, DD-OPG variants, ablations and seeds.
+"""The policy-gradient benchmark's algorithm names, their variants, ablations and seeds.
 
-Algorithm names: ``ddopg``, ``reinforce``, ``ppo``; a DD-OPG variant is written
+Algorithm names: ``ddopg``, ``reinforce``, ``ppo``, ``trpo``. A DD-OPG variant is written
 ``ddopg[key=value,...]`` with :class:`~policies.ddopg.DdopgConfig` fields
-(``ddopg[n_max=5,optimizer_steps=1]``). Free of Prefect, so the CLI checks its arguments
+(``ddopg[n_max=5,optimizer_steps=1]``). An SB3 variant is ``ppo[tuned]`` or ``trpo[tuned]``
+(the published settings for the environment, :data:`policies.sb3_baseline.TUNED`) or
+``ppo[key=value,...]`` with constructor arguments and ``n_envs``, ``normalize``
+(``ppo[n_steps=512,learning_rate=0.001]``). Free of Prefect, so the CLI checks its arguments
 before Prefect is imported (Prefect reads its settings, the API URL among them, at import).
 """
 
@@ -12,8 +15,10 @@ import dataclasses
 from typing import Any
 
 from policies.ddopg import DdopgConfig, default_config
+from policies.sb3_baseline import TUNED, Sb3Config
 
-ALGORITHMS = ("ddopg", "reinforce", "ppo")
+ALGORITHMS = ("ddopg", "reinforce", "ppo", "trpo")
+SB3 = ("ppo", "trpo")
 THESIS_SEEDS = (404, 931, 159, 380, 858, 708, 16, 448, 136, 989)
 ABLATIONS: dict[str, list[str]] = {
     # Fig. 32: memory N_max, with one gradient step and with full optimization; REINFORCE
@@ -53,6 +58,54 @@ def ddopg_config(algorithm: str, env: str = "cartpole") -> DdopgConfig:
     return dataclasses.replace(config, **changes)
 
 
+def base_algorithm(algorithm: str) -> str:
+    """``ppo[tuned]`` -> ``ppo``."""
+    return algorithm.partition("[")[0]
+
+
+def _value(text: str) -> Any:
+    """A setting's value: a bool, an int, a float, or the text."""
+    if text in ("true", "false"):
+        return text == "true"
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def sb3_config(algorithm: str, env: str) -> Sb3Config:
+    """The SB3 configuration an algorithm name stands for on ``env``: ``ppo`` and ``trpo``
+    SB3's defaults, ``<algo>[tuned]`` the published one, ``<algo>[k=v,...]`` the defaults with
+    those changes.
+
+    Raises:
+        ValueError: for an unknown setting, or ``[tuned]`` where none is published.
+    """
+    base, _, rest = algorithm.partition("[")
+    if base not in SB3 or (rest and not rest.endswith("]")):
+        raise ValueError(f"unknown algorithm '{algorithm}' (known: {', '.join(ALGORITHMS)})")
+    if not rest:
+        return Sb3Config(base)
+    if rest == "tuned]":
+        if (base, env) not in TUNED:
+            raise ValueError(
+                f"'{algorithm}': no published {base.upper()} settings for {env} "
+                "(docs/policies.md: the sweep that would choose them)"
+            )
+        return TUNED[base, env]
+    settings = {
+        key: _value(value)
+        for key, _, value in (item.partition("=") for item in rest[:-1].split(","))
+    }
+    n_envs, normalize = settings.pop("n_envs", 1), settings.pop("normalize", False)
+    try:
+        return Sb3Config(base, settings, n_envs, normalize, source=f"SB3 defaults with {rest[:-1]}")
+    except ValueError as error:
+        raise ValueError(f"'{algorithm}': {error}") from None
+
+
 def split_algorithms(text: str) -> list[str]:
     """Split a comma-separated list at the commas outside ``[...]``."""
     names, depth, current = [], 0, ""
@@ -67,8 +120,12 @@ def split_algorithms(text: str) -> list[str]:
     return [n for n in names if n]
 
 
-def check_algorithms(algorithms: list[str]) -> None:
-    """Raise ``ValueError`` for a name that is neither an algorithm nor a DD-OPG variant."""
+def check_algorithms(algorithms: list[str], envs: list[str]) -> None:
+    """Raise ``ValueError`` for a name that is neither an algorithm nor a variant of one on
+    every environment of ``envs``."""
     for a in algorithms:
-        if a not in ALGORITHMS:
+        if base_algorithm(a) in SB3:
+            for env in envs:
+                sb3_config(a, env)
+        elif a not in ALGORITHMS:
             ddopg_config(a)

@@ -14,8 +14,13 @@ import pytest
 from typer.testing import CliRunner
 
 from pipelines.cli import app
-from pipelines.flows.bench_ddopg import bench_ddopg, summarize
-from pipelines.flows.ddopg_variants import ddopg_config, split_algorithms
+from pipelines.flows.bench_ddopg import bench_ddopg, ratio_lines, ratios, summarize
+from pipelines.flows.ddopg_variants import (
+    check_algorithms,
+    ddopg_config,
+    sb3_config,
+    split_algorithms,
+)
 from pipelines.flows.train_ddopg import load_registered, train_ddopg
 from policies.ddopg import rollout
 from policies.environments import make_env
@@ -118,8 +123,44 @@ def test_variants_parse_and_bad_names_are_refused() -> None:
         ddopg_config("ddopg[bogus=1]")
     with pytest.raises(ValueError, match="is not a int"):
         ddopg_config("ddopg[n_max=many]")
-    with pytest.raises(ValueError, match="unknown algorithm 'trpo'"):
-        ddopg_config("trpo")
+    with pytest.raises(ValueError, match="unknown algorithm 'sac'"):
+        ddopg_config("sac")
+    assert split_algorithms("ppo[n_steps=512,learning_rate=0.001],trpo[tuned]") == [
+        "ppo[n_steps=512,learning_rate=0.001]", "trpo[tuned]",
+    ]  # fmt: skip
+    config = sb3_config("ppo[n_steps=512,learning_rate=0.001,normalize=true]", "cartpole")
+    assert config.hyperparameters == {"n_steps": 512, "learning_rate": 0.001}
+    assert config.normalize and config.n_envs == 1
+    assert "InvertedPendulum-v2" in sb3_config("ppo[tuned]", "cartpole").source
+    assert sb3_config("trpo[tuned]", "swimmer").n_envs == 2
+    with pytest.raises(ValueError, match="no published TRPO settings for cartpole"):
+        check_algorithms(["trpo[tuned]"], ["swimmer", "cartpole"])
+    with pytest.raises(ValueError, match=r"'trpo\[n_step=5\]': TRPO takes no setting"):
+        sb3_config("trpo[n_step=5]", "cartpole")
+
+
+def test_the_ratio_is_ddopg_over_the_best_tuned_baseline() -> None:
+    summary = [
+        {"env": "cartpole", "algo": a, "eval_steps_to_95_median": m}
+        for a, m in (("ddopg", 4000.0), ("ppo", 1000.0), ("ppo[tuned]", 8000.0),
+                     ("trpo[tuned]", 10000.0))
+    ] + [{"env": "swimmer", "algo": "ddopg"}, {"env": "swimmer", "algo": "ppo[tuned]"}]  # fmt: skip
+    assert ratios(summary) == [
+        {"env": "cartpole", "baseline": "ppo[tuned]", "ddopg_median": 4000.0,
+         "baseline_median": 8000.0, "ratio": 0.5},
+    ]  # fmt: skip
+    assert "(ppo[tuned]): 4000 / 8000 = 0.50" in ratio_lines(summary)
+
+
+def test_sb3_variants_run_with_their_settings(tmp_path: Path, own_tracking_store: str) -> None:
+    out = tmp_path / "b.json"
+    result = bench_ddopg(["cartpole"], ["trpo", "ppo[tuned]"], [404], 600, str(out))
+    evaluations = {e["algo"]: e["steps"] for e in result["evaluations"]}
+    assert evaluations["trpo"] == [0, 2048]  # SB3's default rollout of 2048 steps
+    assert evaluations["ppo[tuned]"][:3] == [0, 512, 608]  # rollouts of 32: due at 500, 1000
+    sb3 = result["config"]["sb3"]
+    assert sb3["cartpole/ppo[tuned]"]["normalize"] and sb3["cartpole/trpo"]["hyperparameters"] == {}
+    assert result["ratios"] == []  # no DD-OPG in the run
 
 
 @pytest.mark.usefixtures("one_thread")

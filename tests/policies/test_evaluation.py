@@ -12,8 +12,8 @@ from numpy.typing import NDArray
 from policies.ddopg import Ddopg, default_config
 from policies.environments import make_env
 from policies.evaluation import EvaluationProtocol, Evaluator, episode_return
-from policies.ppo_baseline import train_ppo
 from policies.reinforce import ReinforceConfig, train_reinforce
+from policies.sb3_baseline import TUNED, train_ppo, train_sb3
 
 
 def _still(observation: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -57,8 +57,13 @@ def _ddopg(evaluator: Evaluator | None) -> list[float]:
             ).returns
         ),
         lambda evaluator: train_ppo(make_env("cartpole"), 3, 64, evaluator=evaluator).returns,
+        lambda evaluator: (
+            train_sb3(
+                lambda: make_env("cartpole"), TUNED["ppo", "cartpole"], 3, 300, evaluator=evaluator
+            ).returns
+        ),
     ],
-    ids=["ddopg", "reinforce", "ppo"],
+    ids=["ddopg", "reinforce", "ppo", "ppo-tuned-normalized"],
 )
 def test_evaluating_leaves_the_training_as_it_was(train) -> None:  # type: ignore[no-untyped-def]
     evaluator = Evaluator("cartpole", EvaluationProtocol(every_steps=100, episodes=2))

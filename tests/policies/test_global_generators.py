@@ -11,8 +11,8 @@ import torch
 
 from policies.environments import make_env
 from policies.plants import make_plant
-from policies.ppo_baseline import train_ppo
 from policies.reinforce import ReinforceConfig, train_reinforce
+from policies.sb3_baseline import train_ppo
 
 
 def _bayes_opt() -> None:
