@@ -136,18 +136,6 @@ def train_sb3(
     return curve
 
 
-def train_ppo(
-    env: gym.Env[Any, Any],
-    seed: int,
-    steps: int,
-    callback: Callback | None = None,
-    progress: bool = False,
-    evaluator: Evaluator | None = None,
-) -> LearningCurve:
-    """SB3 PPO with its defaults on ``env`` (:func:`train_sb3` with one environment)."""
-    return train_sb3(lambda: env, Sb3Config("ppo"), seed, steps, callback, progress, evaluator)
-
-
 ZOO = "RL Baselines3 Zoo 2.9.0a2 (commit 22e3ff2), hyperparams/{file}, entry {entry}"
 _TRPO_MUJOCO = {  # the Zoo's TRPO defaults for MuJoCo (its "pybullet-defaults" anchor)
     "batch_size": 128, "n_steps": 1024, "gamma": 0.99, "gae_lambda": 0.95,

@@ -13,7 +13,7 @@ from policies.ddopg import Ddopg, default_config
 from policies.environments import make_env
 from policies.evaluation import EvaluationProtocol, Evaluator, episode_return
 from policies.reinforce import ReinforceConfig, train_reinforce
-from policies.sb3_baseline import TUNED, train_ppo, train_sb3
+from policies.sb3_baseline import TUNED, Sb3Config, train_sb3
 
 
 def _still(observation: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -56,7 +56,11 @@ def _ddopg(evaluator: Evaluator | None) -> list[float]:
                 make_env("cartpole"), 3, 400, ReinforceConfig(batch_steps=200), evaluator=evaluator
             ).returns
         ),
-        lambda evaluator: train_ppo(make_env("cartpole"), 3, 64, evaluator=evaluator).returns,
+        lambda evaluator: (
+            train_sb3(
+                lambda: make_env("cartpole"), Sb3Config("ppo"), 3, 64, evaluator=evaluator
+            ).returns
+        ),
         lambda evaluator: (
             train_sb3(
                 lambda: make_env("cartpole"), TUNED["ppo", "cartpole"], 3, 300, evaluator=evaluator

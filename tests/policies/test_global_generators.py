@@ -12,7 +12,7 @@ import torch
 from policies.environments import make_env
 from policies.plants import make_plant
 from policies.reinforce import ReinforceConfig, train_reinforce
-from policies.sb3_baseline import train_ppo
+from policies.sb3_baseline import Sb3Config, train_sb3
 
 
 def _bayes_opt() -> None:
@@ -26,7 +26,7 @@ def _bayes_opt() -> None:
 @pytest.mark.parametrize(
     "search",
     [
-        lambda: train_ppo(make_env("cartpole"), 3, 64),
+        lambda: train_sb3(lambda: make_env("cartpole"), Sb3Config("ppo"), 3, 64),
         lambda: train_reinforce(make_env("cartpole"), 3, 200, ReinforceConfig(batch_steps=100)),
         _bayes_opt,
     ],
