@@ -288,6 +288,8 @@ def bench_ddopg_command(
     json_path: Annotated[Path, typer.Option("--json", help="Output JSON file.")] = Path(
         "bench/ddopg.json"
     ),
+    runner: RunnerOption = "sequential",
+    workers: WorkersOption = 2,
     resume: ResumeOption = False,
 ) -> None:
     """DD-OPG against REINFORCE and SB3 PPO on the same step budget: steps to a return of 95
@@ -311,15 +313,17 @@ def bench_ddopg_command(
         raise typer.BadParameter(str(error)) from error
     if steps < 1:
         raise typer.BadParameter(f"--steps must be positive, got {steps}")
+    check_runner(runner)
     check_tracking()
     use_prefect()
     # Prefect after its API is known
-    from pipelines.flows.bench_ddopg import bench_ddopg, ratio_lines
+    from pipelines.flows.bench_ddopg import ratio_lines, run_benchmark
 
     try:
-        result = bench_ddopg(
-            env_list, algo_list, _ddopg_seeds(seeds), steps, str(json_path), resume
-        )
+        result = run_benchmark(
+            env_list, algo_list, _ddopg_seeds(seeds), steps, str(json_path), resume,
+            runner=runner, workers=workers,  # type: ignore[arg-type]
+        )  # fmt: skip
     except DataError as error:  # a partial file of another configuration to resume
         fail(error)
     for entry in result["summary"]:

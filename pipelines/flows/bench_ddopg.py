@@ -28,6 +28,7 @@ from pipelines.flows.ddopg_variants import (
     sb3_config,
 )
 from pipelines.flows.partial import resumable_run
+from pipelines.flows.runners import Runner, task_runner
 from pipelines.tracking.liveness import mark_stale_runs, tracked_run
 from pipelines.tracking.store import git_commit, use_tracking_store
 from policies.ddopg import Ddopg
@@ -397,4 +398,15 @@ def bench_ddopg(
             f"{e}-training.html": curve_figure(e, records, steps, "curve") for e in envs
         }
         publish(out, result, {".md": markdown_table(summary) + ratio_lines(summary)}, figures)
+    return result
+
+
+def run_benchmark(
+    envs: list[str], algorithms: list[str], seeds: list[int], steps: int, out_json: str,
+    resume: bool = False, *, runner: Runner = "sequential", workers: int = 2,
+) -> dict[str, Any]:  # fmt: skip
+    """:func:`bench_ddopg` on the chosen task runner (every job on one torch thread and
+    seeded, so the runner does not change the numbers)."""
+    configured = bench_ddopg.with_options(task_runner=task_runner(runner, workers))
+    result: dict[str, Any] = configured(envs, algorithms, seeds, steps, out_json, resume)
     return result

@@ -21,6 +21,7 @@ from typing import Any, TypeVar
 import plotly.graph_objects as go
 from prefect.futures import PrefectFuture
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import Progress, TimeElapsedColumn
 
 from pipelines.flows.partial import Resumable
@@ -126,14 +127,16 @@ def run_jobs(
                     def show(waited: float, job: str = job, path: Path = status[key]) -> None:
                         step = _read_status(path)
                         text = f"{job}: {waited:.0f} s" + (f", {step}" if step else "")
-                        progress.update(bar, description=text)
+                        progress.update(bar, description=escape(text))
 
                     done[key] = record(key, _result(futures.pop(key), show))
                     bench.append(done[key])
                     submit_ready()
                     line = outcome(done[key])
                 records.append(done[key])
-                progress.console.print(f"{job}: {line}", highlight=False, soft_wrap=True)
+                progress.console.print(
+                    f"{job}: {line}", highlight=False, soft_wrap=True, markup=False
+                )
                 progress.update(bar, advance=1)
     finally:
         shutil.rmtree(live, ignore_errors=True)

@@ -42,7 +42,7 @@ def _run(
         ) as bench:  # fmt: skip
             return run_jobs(
                 bench, grid, submit, lambda key, y: {"row": {"x": key[0]}, "y": y},
-                describe=lambda key: f"x = {key[0]}", outcome=lambda r: f"y = {r['y']}",
+                describe=lambda key: f"x[{key[0]}]", outcome=lambda r: f"y = {r['y']}",
                 console=console,
             )  # fmt: skip
 
@@ -60,12 +60,12 @@ def test_jobs_run_in_grid_order_and_show_their_latest_step_while_awaited(
             return None
         return square.submit(key[0], live, 2.5 if key == (1,) else 0.0)
 
-    with pytest.raises(RuntimeError, match=r"job 1/3: x = 3 waits on a job that comes after"):
+    with pytest.raises(RuntimeError, match=r"job 1/3: x\[3\] waits on a job that comes after"):
         _run(tmp_path, grid, submit)
     records, screen = _run(tmp_path, [(1,), (3,), (2,)], submit)
     assert [r["y"] for r in records] == [1, 9, 4]
-    assert "job 1/3: x = 1: y = 1" in screen and "job 3/3: x = 2: y = 4" in screen
-    assert "job 1/3: x = 1: 1 s, step 7: loss 0.5" in screen  # the live line while it ran
+    assert "job 1/3: x[1]: y = 1" in screen and "job 3/3: x[2]: y = 4" in screen
+    assert "job 1/3: x[1]: 1 s, step 7: loss 0.5" in screen  # the live line, [ ] shown as is
 
 
 def test_a_resumed_run_takes_the_finished_jobs_from_the_partial_file(
@@ -83,4 +83,4 @@ def test_a_resumed_run_takes_the_finished_jobs_from_the_partial_file(
     records, screen = _run(tmp_path, [(1,), (2,)], submit, resume=True)
     assert [r["y"] for r in records] == [1, 4]
     assert calls == [1, 2, 2]
-    assert "job 1/2: x = 1: done before (partial file)" in screen
+    assert "job 1/2: x[1]: done before (partial file)" in screen

@@ -14,7 +14,7 @@ import pytest
 from typer.testing import CliRunner
 
 from pipelines.cli import app
-from pipelines.flows.bench_ddopg import bench_ddopg, ratio_lines, ratios, summarize
+from pipelines.flows.bench_ddopg import bench_ddopg, ratio_lines, ratios, run_benchmark, summarize
 from pipelines.flows.ddopg_variants import (
     check_algorithms,
     ddopg_config,
@@ -219,3 +219,18 @@ def test_bad_input_is_refused_with_a_clear_message(own_tracking_store: str) -> N
     assert variant.exit_code == 2 and "no setting" in variant.output
     unknown = runner.invoke(app, ["bench", "ddopg", "--envs", "acrobot"])
     assert unknown.exit_code == 2 and "unknown environment 'acrobot'" in unknown.output
+
+
+def test_dask_gives_the_rows_of_the_sequential_runner(
+    tmp_path: Path, own_tracking_store: str
+) -> None:
+    def rows(runner: str) -> list[dict[str, object]]:
+        result = run_benchmark(
+            ["cartpole"], ["ddopg", "reinforce"], [404], 300, str(tmp_path / f"{runner}.json"),
+            runner=runner, workers=1,  # type: ignore[arg-type]
+        )  # fmt: skip
+        return [
+            {k: v for k, v in r.items() if k not in ("seconds", "run_id")} for r in result["rows"]
+        ]
+
+    assert rows("dask") == rows("sequential")
