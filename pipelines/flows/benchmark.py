@@ -36,8 +36,9 @@ class LiveStatus:
     """A job's latest training step and metrics, for the flow's progress line: a callback
     ``(step, metrics)`` that rewrites one short text file at most every ``every`` seconds.
 
-    A file, because a job may run in another process (a local Dask worker); a worker that
-    cannot write there (a remote cluster) stops trying, and its job shows only its time.
+    A file, because a job may run in another process (a local Dask worker). A worker on
+    another machine writes its own copy, which the flow never sees: its job shows only its
+    seconds; where the file cannot be written at all, the job stops trying.
     """
 
     def __init__(self, path: str | None, every: float = 1.0) -> None:
