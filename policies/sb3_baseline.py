@@ -164,6 +164,13 @@ TUNED: dict[tuple[str, str], Sb3Config] = {
          "policy_kwargs": {"log_std_init": -3.29, "ortho_init": False}},
         normalize=True, source=ZOO.format(file="ppo.yml", entry="MountainCarContinuous-v0"),
     ),
+    ("trpo", "cartpole"): Sb3Config(
+        "trpo", {"n_steps": 256, "target_kl": 0.03}, normalize=True,
+        source="Deft's sweep (the Zoo has no TRPO entry for an inverted pendulum): 12 settings "
+        "(n_steps 256-2048, target_kl 0.01/0.03, normalize), 25,000 steps, seeds 1-3 (not "
+        "benchmarked), the largest mean evaluation return (97.4); "
+        "bench/sweep-trpo-cartpole-a.json and -b.json, 2026-12-17",
+    ),
     ("trpo", "swimmer"): Sb3Config(
         "trpo", _TRPO_MUJOCO | {"gamma": 0.9999},
         n_envs=2, normalize=True, source=ZOO.format(file="trpo.yml", entry="Swimmer-v4"),

@@ -133,8 +133,8 @@ def test_variants_parse_and_bad_names_are_refused() -> None:
     assert config.normalize and config.n_envs == 1
     assert "InvertedPendulum-v2" in sb3_config("ppo[tuned]", "cartpole").source
     assert sb3_config("trpo[tuned]", "swimmer").n_envs == 2
-    with pytest.raises(ValueError, match="no published TRPO settings for cartpole"):
-        check_algorithms(["trpo[tuned]"], ["swimmer", "cartpole"])
+    with pytest.raises(ValueError, match="no published TRPO settings for cartpole-lag"):
+        check_algorithms(["trpo[tuned]"], ["swimmer", "cartpole-lag"])
     with pytest.raises(ValueError, match=r"'trpo\[n_step=5\]': TRPO takes no setting"):
         sb3_config("trpo[n_step=5]", "cartpole")
 
