@@ -147,8 +147,11 @@ def test_a_killed_flow_leaves_no_dangling_version_and_reruns(
         "--store", str(store),
     ]  # fmt: skip
     env = os.environ.copy()
-    flow = subprocess.Popen(command, cwd=REPO, env=env, start_new_session=True)
     client = mlflow.MlflowClient()
+    # the store's tables first: two processes creating them at once on a new SQLite file
+    # collide (SQLAlchemy's CircularDependencyError under load)
+    client.search_experiments()
+    flow = subprocess.Popen(command, cwd=REPO, env=env, start_new_session=True)
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline and flow.poll() is None:
         versions = client.search_model_versions("name = 'synthetic3-arx'")
