@@ -13,7 +13,8 @@ training statistics and predictions un-normalized. Metrics pool the predicted sa
   original units is ruled by the output with the largest numbers).
 
 Density and interval are those of the model's predictive distribution
-(:mod:`sysid.predictive_density`): Gaussian for the moment-matched models, the mixture of its
+(:mod:`sysid.predictive_density`): Gaussian for the moment-matched models (with the outputs' joint
+covariance where the model gives one), the mixture of its
 samples for PR-SSM. Where the test output is recorded noise-free
 (:attr:`sysid.data.Dataset.test_measurement_std`), NLL and coverage score a measurement of
 it, in expectation over the measurement noise; the RMSE stays against the noise-free output.
@@ -88,11 +89,14 @@ class ExperimentPrediction:
     """A sample-based model's noise-free output samples, shape ``(S, T, Dy)``."""
     noise_std: NDArray[np.float64] | None = None
     """Their sensor noise std, shape ``(Dy,)``."""
+    cov: NDArray[np.float64] | None = None
+    """A Gaussian prediction's joint covariance of the outputs, shape ``(T, Dy, Dy)``."""
 
     def marginals(self, start: int = 0) -> Marginals:
         """The predictive distribution from row ``start`` on."""
         samples = None if self.samples is None else self.samples[:, start:]
-        return Marginals(self.mean[start:], self.std[start:], samples, self.noise_std)
+        cov = None if self.cov is None else self.cov[start:]
+        return Marginals(self.mean[start:], self.std[start:], samples, self.noise_std, cov)
 
 
 def normalized(experiment: Experiment, norm: Normalization) -> Recording:
@@ -144,7 +148,7 @@ def predict_test(model: Simulator, dataset: Dataset) -> list[ExperimentPredictio
         predictions.append(
             ExperimentPrediction(
                 e.name, e.t, e.y, marginals.mean, marginals.std, model.lag,
-                marginals.samples, marginals.noise_std,
+                marginals.samples, marginals.noise_std, marginals.cov,
             )
         )  # fmt: skip
     return predictions
@@ -168,7 +172,12 @@ def predict_in_units(
         raise FloatingPointError("non-finite prediction")
     std = np.sqrt(var) * norm.y_std
     if pred.samples is None or pred.noise_var is None:
-        return Marginals(mean * norm.y_std + norm.y_mean, std)
+        cov = None
+        if pred.cov is not None and mean.shape[1] > 1:
+            cov = pred.cov.numpy() * np.outer(norm.y_std, norm.y_std)
+            if not np.isfinite(cov).all():
+                raise FloatingPointError("non-finite prediction")
+        return Marginals(mean * norm.y_std + norm.y_mean, std, cov=cov)
     samples = pred.samples.numpy() * norm.y_std + norm.y_mean
     noise_std = np.sqrt(pred.noise_var.numpy()) * norm.y_std
     return Marginals(mean * norm.y_std + norm.y_mean, std, samples, noise_std)

@@ -65,6 +65,20 @@ Policies = list[Policy | None] | None
 ``None`` for open-loop (given) inputs."""
 
 
+def _likelihood(pred: Predictive, lag: int, joint: bool) -> dist.TorchDistribution:
+    """The observations' predictive distribution per time step from row ``lag`` on (eq. 65):
+    with ``joint``, the Gaussian of all outputs with their moment-matched covariance, else
+    the product of the per-output marginals."""
+    mean = pred.mean[lag:]
+    if not joint or pred.cov is None or mean.shape[1] == 1:
+        marginals = dist.Normal(mean, pred.var[lag:].sqrt())
+        independent: dist.TorchDistribution = marginals.to_event(1)  # type: ignore[no-untyped-call]
+        return independent
+    cov = pred.cov[lag:]
+    factor = jitter_cholesky((cov + cov.transpose(1, 2)) / 2).factor
+    return dist.MultivariateNormal(mean, scale_tril=factor)
+
+
 class _EmptyGuide(LocalParamModule):
     """Maximum likelihood: no latent sample sites to approximate."""
 
@@ -90,6 +104,9 @@ class MSGP(LocalParamModule):
         init_steps: L-BFGS steps of the sparse GP-NARX that initializes the model.
         process_noise_fraction: the share of the GP-NARX's noise variance that starts as
             process noise; the rest starts as observation noise.
+        output_covariance: with several outputs, score each time step under the joint
+            Gaussian of all outputs with their moment-matched covariance (eq. 65); ``False``
+            drops the cross-output covariance (the product of the per-output marginals).
         seed: seeds the initialization.
         jitter: base relative jitter on ``K``.
     """
@@ -116,10 +133,12 @@ class MSGP(LocalParamModule):
         patience: int = 3,
         init_steps: int = 300,
         process_noise_fraction: float = 0.1,
+        output_covariance: bool = True,
         seed: int = 0,
         jitter: float = 1e-6,
     ) -> None:
         super().__init__()
+        self.output_covariance = output_covariance
         self.history_u, self.history_y = history_u, history_y
         self.num_inducing, self.num_steps, self.lr = num_inducing, num_steps, lr
         self.init_steps, self.seed, self.jitter = init_steps, seed, jitter
@@ -291,9 +310,17 @@ class MSGP(LocalParamModule):
             u.shape[0] - lag, history_y=ly, history_u=lu, feedback_noise=self.process_noise,
             output_noise=self.obs_noise, given_commands=u[lag - 1 : lag],
         )  # fmt: skip
+        # next_cov's first block is Cov(x_{t+1}), process noise included
+        cov = torch.cat(
+            [
+                torch.diag(self.obs_noise).expand(lag, dy, dy),
+                loop.next_cov[:, :dy, :dy] + torch.diag(self.obs_noise),
+            ]
+        )
         return Predictive(
             mean=torch.cat([y_init, loop.x_mean[1:]]),
-            var=torch.cat([self.obs_noise.expand(lag, dy), loop.x_var[1:] + self.obs_noise]),
+            var=cov.diagonal(dim1=1, dim2=2),
+            cov=cov,
         )
 
     def forward(self, recordings: list[Recording], policies: Policies = None) -> None:
@@ -309,9 +336,8 @@ class MSGP(LocalParamModule):
         for i, (u, y) in enumerate(recordings):
             policy = policies[i] if policies is not None else None
             pred = self._simulate(posterior, u, y[: self.lag], policy)
-            mean, std = pred.mean[self.lag :], pred.var[self.lag :].sqrt()
-            with pyro.plate(f"time_{i}", mean.shape[0]):
-                likelihood = dist.Normal(mean, std).to_event(1)  # type: ignore[no-untyped-call]
+            with pyro.plate(f"time_{i}", pred.mean.shape[0] - self.lag):
+                likelihood = _likelihood(pred, self.lag, self.output_covariance)
                 pyro.sample(f"y_{i}", likelihood, obs=y[self.lag :])
         pyro.factor("complexity", -self.complexity(chol))
 

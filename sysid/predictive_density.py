@@ -4,7 +4,9 @@ central 95 % interval, the two things NLL and coverage are scored from.
 Two kinds (:attr:`Marginals.kind`):
 
 - ``gaussian``: the moment-matched models (ARX, GP-NARX, MSGP, the training mean) predict
-  ``N(mean, std^2)`` per output;
+  ``N(mean, std^2)`` per output; where the model gives the outputs' joint covariance
+  (moment matching of several outputs), the output vector's density is that joint Gaussian's,
+  else the product of the marginals (the training mean);
 - ``sample mixture``: a sample-based model (PR-SSM) predicts ``S`` noise-free output
   trajectories ``f_s`` and a sensor noise std ``r``; its predictive distribution at a time
   step is the equal-weight mixture ``(1/S) sum_s N(f_s, diag(r^2))``, which is exactly the
@@ -14,7 +16,8 @@ Two kinds (:attr:`Marginals.kind`):
 Where a dataset's test output is recorded noise-free while the model predicts a measurement
 (the synthetic systems), :func:`expected_under_measurement` scores the prediction against a
 measurement ``y + e``, ``e ~ N(0, measurement_std^2)``, in expectation over ``e``: Gauss-Hermite
-quadrature for the log density, closed form for the coverage.
+quadrature for the log density (closed form for a joint Gaussian's), closed form for the
+coverage.
 """
 
 from __future__ import annotations
@@ -54,10 +57,20 @@ class Marginals:
     """A sample mixture's noise-free components ``(S, N, Dy)``; ``None`` for a Gaussian."""
     noise_std: Array | None = None
     """A sample mixture's component std per output, ``(Dy,)``."""
+    cov: Array | None = None
+    """A Gaussian's joint covariance of the outputs ``(N, Dy, Dy)`` (its diagonal is
+    ``std^2``), or ``None`` for independent outputs."""
 
     def __post_init__(self) -> None:
         if (self.samples is None) != (self.noise_std is None):
             raise ValueError("a sample mixture needs both its samples and its noise std")
+        if self.cov is not None and (
+            self.samples is not None or self.cov.shape != (*self.mean.shape, self.mean.shape[1])
+        ):
+            raise ValueError(
+                f"a joint covariance {self.cov.shape} belongs to a Gaussian of mean "
+                f"{self.mean.shape}"
+            )
         if self.samples is not None and self.samples.shape[1:] != self.mean.shape:
             raise ValueError(
                 f"samples {self.samples.shape} do not match the mean {self.mean.shape}"
@@ -69,12 +82,13 @@ class Marginals:
 
     def log_density(self, y: Array) -> tuple[Array, Array]:
         """Log predictive density of ``y (N, Dy)``: per output ``(N, Dy)`` (marginals) and
-        of the whole output vector ``(N,)``. A Gaussian prediction carries no covariance
-        between outputs, so its vector density is the product of its marginals; a mixture's
-        is the mixture's own."""
+        of the whole output vector ``(N,)``: a Gaussian's with its joint covariance where
+        it has one, else the product of its marginals; a mixture's is the mixture's own."""
         if self.samples is None:
             per_output = _normal_log_pdf(y, self.mean, self.std)
-            return per_output, per_output.sum(axis=1)
+            if self.cov is None or y.shape[1] == 1:
+                return per_output, per_output.sum(axis=1)
+            return per_output, _mvn_log_pdf(y, self.mean, self.cov)
         assert self.noise_std is not None
         components = _normal_log_pdf(y[None], self.samples, self.noise_std)  # (S, N, Dy)
         count = math.log(self.samples.shape[0])
@@ -104,6 +118,16 @@ class Marginals:
 
 def _normal_log_pdf(y: Array, mean: Array, std: Array) -> Array:
     return -0.5 * (((y - mean) / std) ** 2 + np.log(2 * math.pi * std**2))
+
+
+def _mvn_log_pdf(y: Array, mean: Array, cov: Array) -> Array:
+    """``log N(y_n; mean_n, cov_n)`` per row, ``(N,)``."""
+    factor = np.linalg.cholesky(cov)
+    white = np.linalg.solve(factor, (y - mean)[..., None])[..., 0]
+    half_logdet = np.log(np.diagonal(factor, axis1=1, axis2=2)).sum(axis=1)
+    return np.asarray(
+        -0.5 * (white**2).sum(axis=1) - half_logdet - 0.5 * y.shape[1] * math.log(2 * math.pi)
+    )
 
 
 @dataclass(frozen=True)
@@ -138,7 +162,11 @@ def expected_under_measurement(
     per_output = sum(
         w * marginals.log_density(y + x * sigma)[0] for x, w in zip(nodes, weights, strict=True)
     )
-    if marginals.samples is None:  # a product of marginals: the expectation factors
+    if marginals.samples is None and marginals.cov is not None and y.shape[1] > 1:
+        # E log N(y + e; m, C) = log N(y; m, C) - tr(C^-1 diag(sigma^2)) / 2
+        trace = np.einsum("nii->n", np.linalg.inv(marginals.cov) * sigma**2)
+        joint = marginals.log_density(y)[1] - 0.5 * trace
+    elif marginals.samples is None:  # a product of marginals: the expectation factors
         joint = per_output.sum(axis=1)
     else:  # the mixture's joint density needs the grid over all outputs
         if y.shape[1] > MAX_GRID_OUTPUTS:

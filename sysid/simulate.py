@@ -39,6 +39,9 @@ class Predictive:
     their equal-weight mixture of ``N(sample, noise_var)``."""
     noise_var: Tensor | None = None
     """The mixture components' variance per output, ``(Dy,)``."""
+    cov: Tensor | None = None
+    """The joint covariance of the outputs ``(T, Dy, Dy)`` where moment matching gives it
+    (its diagonal is :attr:`var`); ``None`` where only the marginals are computed."""
 
 
 def regressors(u: Tensor, y: Tensor, history_u: int, history_y: int) -> tuple[Tensor, Tensor]:
@@ -98,8 +101,9 @@ def free_simulation(
         propagate_uncertainty: ``False`` propagates the mean only (zero window covariance).
 
     Returns:
-        Predictive mean and variance of the outputs, shape ``(T, Dy)``; the first ``L`` rows
-        are ``y_init`` with variance ``init_var``.
+        Predictive mean and variance of the outputs, shape ``(T, Dy)``, and their joint
+        covariance ``(T, Dy, Dy)``; the first ``L`` rows are ``y_init`` with variance
+        ``init_var``.
     """
     lag = max(history_u, history_y)
     steps, dy, du = u.shape[0], y_init.shape[1], u.shape[1]
@@ -117,7 +121,7 @@ def free_simulation(
     )
     cov = torch.zeros(ny + nu, ny + nu, dtype=dtype)
     cov[:ny, :ny] = torch.diag(init_var.repeat(history_y))
-    means, variances = [y_init], [init_var.expand(lag, dy)]
+    means, covs = [y_init], [torch.diag(init_var).expand(lag, dy, dy)]
     dw = du if history_u > 0 else 0  # inputs that enter the regressors
     # each step extends the window w by x_t (and u_t): the next window, newest first, picks
     # from e = [w, x_t, u_t] with one gather, of the means and of the joint covariance
@@ -130,17 +134,18 @@ def free_simulation(
     )
     pick = torch.tensor(picked)
     pick_cov = (pick[:, None] * ext + pick[None, :]).reshape(-1)
-    feedback = torch.diag(feedback_noise)
+    feedback, output = torch.diag(feedback_noise), torch.diag(output_noise)
     blind = torch.zeros_like(cov)[None]
     for t in range(lag, steps):
         seen = cov[None] if propagate_uncertainty else blind
         f_mean, f_cov, f_gain = step(mean[None], seen)
         x_mean, x_cov, x_cross = f_mean[0], f_cov[0] + feedback, seen[0] @ f_gain[0]  # (D, Dy)
         means.append(f_mean)
-        variances.append((x_cov.diagonal() + output_noise)[None])
+        covs.append((x_cov + output)[None])
         joint = torch.cat([torch.cat([cov, x_cross], 1), torch.cat([x_cross.T, x_cov], 1)])
         u_mean = u[t, :dw]
         joint = torch.nn.functional.pad(joint, (0, dw, 0, dw))  # known inputs
         cov = joint.reshape(-1)[pick_cov].view(ny + nu, ny + nu)
         mean = torch.cat([mean, x_mean, u_mean])[pick]
-    return Predictive(mean=torch.cat(means), var=torch.cat(variances))
+    out_cov = torch.cat(covs)
+    return Predictive(mean=torch.cat(means), var=out_cov.diagonal(dim1=1, dim2=2), cov=out_cov)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from sysid.data import DataError, Dataset, Protocol
+from sysid.data import Channel, DataError, Dataset, Protocol
 from sysid.evaluate import ExperimentPrediction, metrics, predict_test, training_recordings
 from sysid.simulate import Predictive
 from tests.conftest import make_experiment
@@ -134,3 +134,40 @@ def test_nan_inputs_and_mismatched_channels_are_refused_at_the_dataset() -> None
     )
     with pytest.raises(DataError, match="channels/period"):
         Dataset("d", (train, test), Protocol(1, 1))
+
+
+class CorrelatedPersistence:
+    """Two outputs: the last given ones, with unit variances and correlation 0.8 (normalized)."""
+
+    lag = 2
+
+    def simulate(self, u: torch.Tensor, y_init: torch.Tensor) -> Predictive:
+        mean = y_init[-1:].expand(u.shape[0], -1).clone()
+        cov = torch.tensor([[1.0, 0.8], [0.8, 1.0]], dtype=torch.float64).expand(u.shape[0], 2, 2)
+        return Predictive(mean=mean, var=torch.ones_like(mean), cov=cov)
+
+
+def test_a_joint_gaussian_is_scored_by_its_covariance_in_original_units() -> None:
+    from scipy.stats import multivariate_normal
+
+    outputs = (Channel("angle", "output", "rad"), Channel("rate", "output", "rad/s"))
+    rng = np.random.default_rng(3)
+    parts = [
+        dataclasses.replace(
+            make_experiment(name, name, seed=seed),
+            outputs=outputs,
+            y=rng.standard_normal((20, 2)) * [1.0, 30.0],
+        )
+        for name, seed in (("train", 0), ("test", 1))
+    ]
+    dataset = Dataset("two", tuple(parts), Protocol(history_u=1, history_y=2))
+    (pred,) = predict_test(CorrelatedPersistence(), dataset)
+    s = dataset.normalization.y_std
+    assert pred.cov is not None
+    cross = 0.8 * s[0] * s[1]
+    np.testing.assert_allclose(pred.cov[5], [[s[0] ** 2, cross], [cross, s[1] ** 2]])
+    y = parts[1].y[2:]
+    want = multivariate_normal(pred.mean[2], pred.cov[2]).logpdf(y)
+    assert math.isclose(metrics([pred]).nll, float(-want.mean()), rel_tol=1e-12)
+    independent = metrics([dataclasses.replace(pred, cov=None)]).nll
+    assert not math.isclose(independent, metrics([pred]).nll, rel_tol=1e-3)

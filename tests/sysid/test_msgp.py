@@ -193,3 +193,51 @@ def test_the_initial_noise_split() -> None:
     torch.testing.assert_close(model.process_noise, 0.25 * total)
     with pytest.raises(ValueError, match="process_noise_fraction"):
         small_model(process_noise_fraction=1.0)
+
+
+def _coupled_system(steps: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Two outputs driven by one input and by each other, with process noise."""
+    g = torch.Generator().manual_seed(seed)
+    a = torch.tensor([[0.6, 0.3], [0.4, 0.5]], dtype=torch.float64)
+    b = torch.tensor([0.5, -0.3], dtype=torch.float64)
+    u = torch.rand(steps, 1, generator=g, dtype=torch.float64) * 2 - 1
+    y = torch.zeros(steps, 2, dtype=torch.float64)
+    for t in range(1, steps):
+        w = 0.1 * torch.randn(2, generator=g, dtype=torch.float64)
+        y[t] = a @ y[t - 1] + b * u[t - 1, 0] + w
+    return u, y
+
+
+def test_several_outputs_are_scored_under_their_joint_covariance() -> None:
+    """Eq. 65 with Dy = 2: the trajectory's log-likelihood is that of the joint Gaussian with
+    the moment-matched cross-output covariance; ``output_covariance=False`` is the product of
+    the marginals, and the two differ."""
+    from sysid.closed_loop import LinearFeedback
+
+    data = [_coupled_system(80, 9)]
+    (u, y) = data[0]
+    model = small_model(seed=9)
+    model.initialize(data)
+    pred = model._simulate(model.posterior(), u, y[:1])
+    assert pred.cov is not None and pred.cov.shape == (80, 2, 2)
+    joint = torch.distributions.MultivariateNormal(pred.mean[1:], pred.cov[1:])
+    marginals = torch.distributions.Normal(pred.mean[1:], pred.var[1:].sqrt())
+    expected = {
+        True: joint.log_prob(y[1:]).sum(),
+        False: marginals.log_prob(y[1:]).sum(),
+    }
+    for output_covariance, want in expected.items():
+        model.output_covariance = output_covariance
+        trace = poutine.trace(model).get_trace(data)
+        trace.compute_log_prob()
+        torch.testing.assert_close(trace.nodes["y_0"]["log_prob_sum"], want, rtol=1e-10, atol=0)
+    assert abs(float(expected[True] - expected[False])) > 0.1
+    # the closed loop's covariance is the same quantity: a feedback commanding zero is the
+    # open loop over zero inputs
+    silent = LinearFeedback.static(torch.zeros(1, 2, dtype=torch.float64), torch.zeros(1))
+    zero = u.clone()
+    zero[1:] = 0.0
+    closed = model.simulate(u, y[:1], policy=silent)
+    opened = model.simulate(zero, y[:1])
+    assert closed.cov is not None and opened.cov is not None
+    torch.testing.assert_close(closed.cov, opened.cov, rtol=1e-10, atol=1e-12)

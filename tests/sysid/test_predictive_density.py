@@ -114,3 +114,46 @@ def test_a_mixture_scored_against_a_measurement_agrees_with_monte_carlo(outputs:
 def test_a_mixture_without_its_noise_std_is_refused() -> None:
     with pytest.raises(ValueError, match="both its samples and its noise std"):
         Marginals(np.zeros((2, 1)), np.ones((2, 1)), np.zeros((3, 2, 1)))
+
+
+def _correlated_gaussian(seed: int, points: int = 4) -> Marginals:
+    rng = np.random.default_rng(seed)
+    roots = rng.normal(size=(points, 2, 2))
+    cov = roots @ roots.transpose(0, 2, 1) + 0.1 * np.eye(2)
+    std = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
+    return Marginals(rng.normal(size=(points, 2)), std, cov=cov)
+
+
+def test_a_joint_gaussian_scores_the_output_vector_under_its_covariance() -> None:
+    from scipy.stats import multivariate_normal
+
+    m = _correlated_gaussian(8)
+    assert m.cov is not None
+    y = np.random.default_rng(9).normal(size=(4, 2))
+    per_output, joint = m.log_density(y)
+    want = [multivariate_normal(m.mean[n], m.cov[n]).logpdf(y[n]) for n in range(4)]
+    np.testing.assert_allclose(joint, want, rtol=1e-12)
+    np.testing.assert_allclose(per_output, norm.logpdf(y, m.mean, m.std), rtol=1e-12)
+    independent = Marginals(m.mean, m.std).log_density(y)[1]
+    assert np.abs(joint - independent).max() > 0.1  # the covariance matters here
+
+
+def test_a_joint_gaussian_scored_against_a_measurement_agrees_with_monte_carlo() -> None:
+    m = _correlated_gaussian(10)
+    y = np.random.default_rng(11).normal(size=(4, 2))
+    sigma = np.array([0.4, 1.0])
+    point = expected_under_measurement(m, y, sigma)
+    draws = 200_000
+    noisy = y[None] + sigma * np.random.default_rng(12).standard_normal((draws, 4, 2))
+    assert m.cov is not None
+    repeated = Marginals(
+        np.tile(m.mean, (draws, 1)), np.tile(m.std, (draws, 1)), cov=np.tile(m.cov, (draws, 1, 1))
+    )
+    joint = repeated.log_density(noisy.reshape(-1, 2))[1].reshape(draws, 4)
+    # Monte Carlo's standard error is under 0.01 here
+    np.testing.assert_allclose(point.joint_log_density, joint.mean(axis=0), atol=0.03)
+
+
+def test_a_joint_covariance_of_the_wrong_shape_is_refused() -> None:
+    with pytest.raises(ValueError, match="joint covariance"):
+        Marginals(np.zeros((3, 2)), np.ones((3, 2)), cov=np.zeros((3, 2, 3)))
