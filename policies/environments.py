@@ -10,6 +10,7 @@ id with a continuous action box works too, at its registered horizon.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,7 +19,10 @@ import numpy as np
 from gymnasium.wrappers import TimeLimit
 from numpy.typing import NDArray
 
+from policies.plants.base import Plant
 from policies.plants.cartpole_lag import CartpoleLag
+from policies.plants.learned import LearnedPlant
+from sysid.persistence import TrainedModel
 
 
 @dataclass(frozen=True)
@@ -44,10 +48,15 @@ class CartpoleLagEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
     quotient, shape ``(6,)`` (the plant measures no velocities). Action: the commanded cart
     acceleration in m/s^2. Reward 1 per step inside the safety limits, minus a small
     penalty on the distance from the origin so that balancing in place is preferred.
+
+    Args:
+        make_plant: ``seed -> plant`` with the cartpole-lag interface (default: the MuJoCo
+            plant; :func:`learned_env` puts a learned simulator there).
     """
 
-    def __init__(self) -> None:
-        self.plant = CartpoleLag(seed=0)
+    def __init__(self, make_plant: Callable[[int], Plant] = CartpoleLag) -> None:
+        self.make_plant = make_plant
+        self.plant = make_plant(0)
         limit = self.plant.command_limit.astype(np.float64)
         self.action_space = gym.spaces.Box(-limit, limit, dtype=np.float64)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(6,), dtype=np.float64)
@@ -64,7 +73,7 @@ class CartpoleLagEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
     ) -> tuple[NDArray[np.float64], dict[str, Any]]:
         super().reset(seed=seed)
         if seed is not None:
-            self.plant = CartpoleLag(seed=seed)
+            self.plant = self.make_plant(seed)
         y = self.plant.reset()
         self.previous = y
         return self._observation(y), {}
@@ -111,6 +120,24 @@ def make_env(name: str, horizon: int | None = None) -> gym.Env[Any, Any]:
         inner = gym.make(gym_id).unwrapped
     check_continuous(inner, name)
     return TimeLimit(inner, max_episode_steps=steps)
+
+
+def learned_env(name: str, trained: TrainedModel, horizon: int | None = None) -> gym.Env[Any, Any]:
+    """Environment ``name`` with a trained PR-SSM in its plant's place
+    (:class:`policies.plants.learned.LearnedPlant`): the same observations, reward, limits
+    and horizon. The model must fit the plant (:func:`policies.plants.learned.check_model_fits`).
+
+    Raises:
+        ValueError: for an environment without a plant behind it (only ``cartpole-lag``
+            observes a plant's measurements).
+    """
+    if name != "cartpole-lag":
+        raise ValueError(
+            f"environment '{name}' has no learned simulator: only cartpole-lag observes a "
+            "plant's measurements"
+        )
+    inner = CartpoleLagEnv(lambda seed: LearnedPlant(trained, CartpoleLag(seed), seed))
+    return TimeLimit(inner, max_episode_steps=horizon_of(name) if horizon is None else horizon)
 
 
 def check_continuous(env: gym.Env[Any, Any], name: str) -> None:

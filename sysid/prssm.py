@@ -372,6 +372,43 @@ class SampledPrediction:
         return torch.quantile(self.samples, torch.as_tensor(q, dtype=self.samples.dtype), dim=0)
 
 
+@dataclass(frozen=True)
+class SampledDynamics:
+    """One draw of the transition function from ``q(z)``, stepped one period at a time: a
+    learned simulator's dynamics (:class:`policies.plants.learned.LearnedPlant`), normalized
+    units. Each step draws the GP's conditional spread and the process noise afresh, as the
+    model's own free simulation does (eq. 92)."""
+
+    model: TransitionModel
+    guide: VariationalPosterior
+    chol: Tensor
+    """:meth:`TransitionModel.factor`."""
+    z: Tensor
+    """The inducing outputs drawn, ``(1, 1, Dx, P)``."""
+    generator: torch.Generator
+
+    def initial_state(self, u: Tensor, y: Tensor) -> Tensor:
+        """A draw from the recognition model's ``q(x_1)`` given the first ``L`` inputs
+        ``(L, Du)`` and outputs ``(L, Dy)``; shape ``(Dx,)``."""
+        with torch.no_grad():
+            loc, std = self.guide.recognition(u[None], y[None])
+            state: Tensor = (loc + std * _randn(self.generator, *loc.shape))[0]
+            return state
+
+    def step(self, x: Tensor, u: Tensor) -> Tensor:
+        """The next latent state ``(Dx,)`` from state ``x (Dx,)`` under input ``u (Du,)``."""
+        with torch.no_grad():
+            eps = _randn(self.generator, 1, 1, 1, x.shape[0])
+            inputs = u.expand(1, 2, u.shape[0])  # the rollout applies u_t before x_{t+1}
+            return self.model.rollout(x[None, None], self.z, eps, inputs, self.chol)[0, 0, -1]
+
+    def observe(self, x: Tensor) -> Tensor:
+        """A measurement of state ``x``: ``C x`` plus sensor noise, ``(Dy,)``."""
+        dy = self.model.output_dim
+        noise = self.model.obs_noise.detach().sqrt() * _randn(self.generator, dy)
+        return x[:dy] + noise
+
+
 def stratified_picks(count: int, batch_size: int, generator: torch.Generator) -> Tensor:
     """``batch_size`` window indices, one uniform draw from each of ``batch_size`` equal strata
     of ``range(count)``: every window as likely as under uniform sampling, but a minibatch
@@ -671,6 +708,14 @@ class PRSSM:
         return SampledPrediction(
             states + noise, states.mean(0), var.sqrt(), states, model.obs_noise.detach()
         )
+
+    def draw_dynamics(self, generator: torch.Generator) -> SampledDynamics:
+        """One function draw from ``q(z)`` to step by hand (:class:`SampledDynamics`)."""
+        model, guide = self._parts()
+        with torch.no_grad():
+            q_z = guide.q_z()
+            z = q_z.loc + q_z.stddev * _randn(generator, 1, 1, *q_z.loc.shape)
+            return SampledDynamics(model, guide, model.factor(), z, generator)
 
     def simulate(self, u: Tensor, y_init: Tensor) -> Predictive:
         """Free simulation of one experiment: ``u (T, Du)``, ``y_init (L, Dy)`` -> ``(T, Dy)``,

@@ -107,6 +107,9 @@ class CartpoleLag:
             self.velocity_reference += h * self.acceleration
             self.data.ctrl[0] = self.velocity_reference
             mujoco.mj_step(self.model, self.data)
-        x, theta = self.data.qpos
-        unsafe = abs(x) > self.position_limit or abs(theta) > self.angle_limit
-        return self._measure(), bool(unsafe)
+        return self._measure(), self.outside_limits(np.asarray(self.data.qpos))
+
+    def outside_limits(self, y: NDArray[np.float64]) -> bool:
+        """Whether the true (noise-free) cart position and pole angle ``(2,)`` are outside
+        the safety limits."""
+        return bool(abs(y[0]) > self.position_limit or abs(y[1]) > self.angle_limit)

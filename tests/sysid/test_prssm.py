@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -210,3 +211,33 @@ def test_the_model_is_the_mean_of_the_last_iterates() -> None:
     assert not torch.equal(final[noise], snapshots[-1][noise])
     with pytest.raises(ValueError, match="average_fraction"):
         PRSSM(2, average_fraction=1.5)
+
+
+def test_stepping_a_function_draw_by_hand_is_the_rollout_of_that_draw() -> None:
+    """:class:`SampledDynamics` steps the same transition as the batched rollout: from the
+    same initial state, function draw and noise, the states agree to rounding."""
+    model = _small(window=2)
+    model.fit(_recordings(du=1, dy=2))
+    dynamics = model.draw_dynamics(torch.Generator().manual_seed(5))
+    u = torch.linspace(-1, 1, 12, dtype=torch.float64)[:, None]
+    y0 = torch.zeros(2, 2, dtype=torch.float64)
+    x = dynamics.initial_state(u[:2], y0)
+    x1 = x.clone()
+    replay = torch.Generator().manual_seed(9)
+    dynamics = dataclasses.replace(dynamics, generator=torch.Generator().manual_seed(9))
+    states = [x]
+    for t in range(11):
+        states.append(dynamics.step(states[-1], u[t]))
+    dx = x.shape[0]
+    eps = torch.stack(
+        [torch.randn(1, 1, 1, dx, generator=replay, dtype=torch.float64) for _ in range(11)]
+    ).reshape(1, 1, 11, dx)
+    transition, _ = model._parts()
+    with torch.no_grad():
+        whole = transition.rollout(x1[None, None], dynamics.z, eps, u[None], dynamics.chol)[0, 0]
+    torch.testing.assert_close(torch.stack(states), whole, rtol=1e-10, atol=1e-12)
+    # a measurement is the first Dy states plus the sensor noise
+    measured = torch.stack([dynamics.observe(states[-1]) for _ in range(4000)])
+    noise_std = transition.obs_noise.detach().sqrt()
+    torch.testing.assert_close(measured.mean(0), states[-1][:2], rtol=0, atol=float(4 * noise_std.max() / 63))
+    torch.testing.assert_close(measured.std(0), noise_std, rtol=0.05, atol=0)
