@@ -269,6 +269,8 @@ class Recognition(nn.Module):
         latent_dim: ``Dx``.
         hidden: hidden units.
         init_std: initial ``sigma_1``.
+        initialize: ``False`` leaves the weights uninitialized, to be loaded: no draw from
+            torch's global generator, which a training in another thread may be using.
     """
 
     def __init__(
@@ -280,15 +282,25 @@ class Recognition(nn.Module):
         *,
         hidden: int = 32,
         init_std: float = 0.1,
+        initialize: bool = True,
     ) -> None:
         super().__init__()
         self.latent_dim, self.output_dim = latent_dim, output_dim
-        self.output_layer = nn.Linear(hidden, 2 * latent_dim, dtype=torch.float64)
+
+        def linear(inputs: int, outputs: int) -> nn.Linear:
+            if initialize:  # nn.Linear's own initialization, from the global generator
+                return nn.Linear(inputs, outputs, dtype=torch.float64)
+            layer: nn.Linear = torch.nn.utils.skip_init(  # type: ignore[no-untyped-call]
+                nn.Linear, inputs, outputs, dtype=torch.float64
+            )
+            return layer
+
+        self.output_layer = linear(hidden, 2 * latent_dim)
         self.net = nn.Sequential(
-            nn.Linear(window * (input_dim + output_dim), hidden, dtype=torch.float64),
-            nn.Tanh(),
-            self.output_layer,
+            linear(window * (input_dim + output_dim), hidden), nn.Tanh(), self.output_layer
         )
+        if not initialize:
+            return
         with torch.no_grad():
             self.output_layer.weight.mul_(0.1)
             self.output_layer.bias.zero_()
@@ -310,6 +322,7 @@ class VariationalPosterior(LocalParamModule):
         dims: ``Dx``, ``Du``, ``Dy`` and ``P``.
         window: ``L`` of the recognition model.
         generator: seeds the inducing output means.
+        initialize: ``False`` leaves the recognition network's weights to be loaded.
     """
 
     z_loc: Tensor
@@ -318,7 +331,12 @@ class VariationalPosterior(LocalParamModule):
     """``sqrt(diag Sigma_d)``, shape ``(Dx, P)``."""
 
     def __init__(
-        self, dims: Dimensions, window: int, *, generator: torch.Generator | None = None
+        self,
+        dims: Dimensions,
+        window: int,
+        *,
+        generator: torch.Generator | None = None,
+        initialize: bool = True,
     ) -> None:
         super().__init__()
         self.window, self.latent_dim = window, dims.latent
@@ -328,7 +346,9 @@ class VariationalPosterior(LocalParamModule):
         self.z_scale = PyroParam(  # type: ignore[assignment]
             torch.full(shape, 0.01, dtype=torch.float64), constraints.positive
         )
-        self.recognition = Recognition(window, dims.input, dims.output, dims.latent)
+        self.recognition = Recognition(
+            window, dims.input, dims.output, dims.latent, initialize=initialize
+        )
 
     def q_z(self) -> dist.MultivariateNormal:
         """``q(z_d)``, batch shape ``(Dx,)``, event ``(P,)``."""
@@ -502,8 +522,9 @@ class PRSSM:
         """``Dx`` of the built model (before :meth:`build`: the requested one, maybe ``None``)."""
         return self.requested_latent_dim if self.model is None else self.model.latent_dim
 
-    def build(self, input_dim: int, output_dim: int) -> None:
-        """Fresh model and guide with the defaults of Table 5 (seeded)."""
+    def build(self, input_dim: int, output_dim: int, *, initialize: bool = True) -> None:
+        """Fresh model and guide with the defaults of Table 5 (seeded; ``initialize=False``
+        leaves the recognition network's weights to be loaded)."""
         latent_dim = self.requested_latent_dim or default_latent_dim(output_dim)
         if latent_dim < output_dim:
             raise ValueError(
@@ -516,7 +537,9 @@ class PRSSM:
         self.model = TransitionModel(
             dims, kernel=self.kernel, generator=generator, rollout_dtype=rollout_dtype
         )
-        self.guide = VariationalPosterior(dims, self.window, generator=generator)
+        self.guide = VariationalPosterior(
+            dims, self.window, generator=generator, initialize=initialize
+        )
 
     def state_tensors(self) -> dict[str, Tensor]:
         """What a trained model is: the state dicts of model and guide, prefixed."""
@@ -528,8 +551,9 @@ class PRSSM:
     def load_state_tensors(
         self, tensors: dict[str, Tensor], input_dim: int, output_dim: int
     ) -> None:
-        """Restore :meth:`state_tensors` into a model built for ``Du``, ``Dy``."""
-        self.build(input_dim, output_dim)
+        """Restore :meth:`state_tensors` into a model built for ``Du``, ``Dy``, without a draw
+        from torch's global generator (a benchmark records one job while the next trains)."""
+        self.build(input_dim, output_dim, initialize=False)
         model, guide = self._parts()
         for prefix, part in (("model", model), ("guide", guide)):
             start = len(prefix) + 1

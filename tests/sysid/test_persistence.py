@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import random
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from sysid.data import build_dataset, load_catalog
 from sysid.evaluate import predict_test, training_recordings
@@ -30,11 +32,16 @@ def test_round_trip_predicts_identically(name: str, tmp_path: Path) -> None:
     model.fit(training_recordings(dataset))
     save_model(TrainedModel(spec, model), tmp_path / "model")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model"]  # no temporary left
+    legacy = np.random.get_state()[1].copy()  # noqa: NPY002 -- the global one must stay
+    generators = torch.get_rng_state(), legacy, random.getstate()
     loaded = load_model(tmp_path / "model")
+    loaded_predictions = predict_test(loaded.model, dataset)
+    # a benchmark loads one job's model while the next job trains on the global generators
+    assert torch.equal(torch.get_rng_state(), generators[0])
+    assert np.array_equal(np.random.get_state()[1], generators[1])  # noqa: NPY002
+    assert random.getstate() == generators[2]
     assert loaded.spec == spec
-    for before, after in zip(
-        predict_test(model, dataset), predict_test(loaded.model, dataset), strict=True
-    ):
+    for before, after in zip(predict_test(model, dataset), loaded_predictions, strict=True):
         np.testing.assert_array_equal(before.mean, after.mean)
         np.testing.assert_array_equal(before.std, after.std)
     test = dataset.split("test")[0]

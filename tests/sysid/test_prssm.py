@@ -239,5 +239,6 @@ def test_stepping_a_function_draw_by_hand_is_the_rollout_of_that_draw() -> None:
     # a measurement is the first Dy states plus the sensor noise
     measured = torch.stack([dynamics.observe(states[-1]) for _ in range(4000)])
     noise_std = transition.obs_noise.detach().sqrt()
-    torch.testing.assert_close(measured.mean(0), states[-1][:2], rtol=0, atol=float(4 * noise_std.max() / 63))
+    within = float(4 * noise_std.max() / 4000**0.5)  # 4 standard errors of the mean
+    torch.testing.assert_close(measured.mean(0), states[-1][:2], rtol=0, atol=within)
     torch.testing.assert_close(measured.std(0), noise_std, rtol=0.05, atol=0)
