@@ -238,3 +238,24 @@ class Ddopg:
             evaluator.finish(self.total_steps, self.act)
         bar.close()
         return self.curve
+
+
+def pretrained(
+    simulator: gym.Env[Any, Any],
+    real: gym.Env[Any, Any],
+    config: DdopgConfig,
+    seed: int,
+    steps: int,
+    callback: Callback | None = None,
+    progress: bool = False,
+) -> tuple[Ddopg, Ddopg]:
+    """DD-OPG on a learned simulator for ``steps`` simulated steps, then a learner on the
+    real environment that starts from the simulator's policy with an empty buffer.
+
+    The simulated trajectories stay in the simulator's learner (the first of the pair): the
+    real learner's surrogate is built from real rollouts only, so a model error never
+    weights the estimate of the real return.
+    """
+    practice = Ddopg.fresh(simulator, config, seed)
+    practice.train(steps, callback=callback, progress=progress)
+    return practice, Ddopg(real, config, practice.params.clone(), TrajectoryBuffer(), seed)

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from policies.plants.base import Plant
 from policies.plants.cartpole_lag import CartpoleLag
-from policies.plants.learned import LearnedPlant
+from policies.plants.learned import LearnedPlant, check_model_fits
 from sysid.persistence import TrainedModel
 
 
@@ -122,20 +122,32 @@ def make_env(name: str, horizon: int | None = None) -> gym.Env[Any, Any]:
     return TimeLimit(inner, max_episode_steps=steps)
 
 
-def learned_env(name: str, trained: TrainedModel, horizon: int | None = None) -> gym.Env[Any, Any]:
+def learned_env(
+    name: str,
+    trained: TrainedModel,
+    data_dt: float,
+    model_name: str = "the model",
+    horizon: int | None = None,
+) -> gym.Env[Any, Any]:
     """Environment ``name`` with a trained PR-SSM in its plant's place
     (:class:`policies.plants.learned.LearnedPlant`): the same observations, reward, limits
-    and horizon. The model must fit the plant (:func:`policies.plants.learned.check_model_fits`).
+    and horizon.
+
+    Args:
+        data_dt: the sampling period of the model's training data, s.
+        model_name: how errors name the model.
 
     Raises:
         ValueError: for an environment without a plant behind it (only ``cartpole-lag``
-            observes a plant's measurements).
+            observes a plant's measurements), or a model that does not fit the plant
+            (:func:`policies.plants.learned.check_model_fits`).
     """
     if name != "cartpole-lag":
         raise ValueError(
             f"environment '{name}' has no learned simulator: only cartpole-lag observes a "
             "plant's measurements"
         )
+    check_model_fits(trained, CartpoleLag(), data_dt, model_name)
     inner = CartpoleLagEnv(lambda seed: LearnedPlant(trained, CartpoleLag(seed), seed))
     return TimeLimit(inner, max_episode_steps=horizon_of(name) if horizon is None else horizon)
 

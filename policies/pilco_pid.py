@@ -29,7 +29,7 @@ from torch import Tensor
 
 from policies.cost import saturating_cost
 from policies.pid import PIDController, PIDStructure
-from policies.plants.base import Plant, Rollout, Signal, run_episode
+from policies.plants.base import Plant, Rollout, Signal, run_episode, white_noise_rollouts
 from policies.propagation import ClosedLoopPrediction, ClosedLoopSetup, predict
 from sysid.narx import GPNARX
 
@@ -303,9 +303,7 @@ def check_problem(plant: Plant, config: PilcoPidConfig) -> None:
 
 def random_rollouts(held: HeldPlant, config: PilcoPidConfig) -> list[Rollout]:
     """The white-noise rollouts that start the loop (seeded by ``config.seed``)."""
-    rng = np.random.default_rng(config.seed)
-    noise = lambda t, y: rng.normal(0.0, config.random_std, held.command_limit.shape)  # noqa: E731
-    return [run_episode(held, noise) for _ in range(config.random_rollouts)]
+    return white_noise_rollouts(held, config.random_rollouts, config.random_std, config.seed)
 
 
 def run_pilco_pid(

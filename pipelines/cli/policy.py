@@ -61,17 +61,39 @@ def ddopg_command(
         str | None,
         typer.Option(help="Continue a registered policy, e.g. models:/cartpole-ddopg@latest."),
     ] = None,
+    pretrain_model: Annotated[
+        str | None,
+        typer.Option(
+            help="Practise first on a registered PR-SSM of the environment's plant as a "
+            "learned simulator, e.g. models:/cartpole-lag-noise-seed1-prssm@champion."
+        ),
+    ] = None,
+    pretrain_steps: Annotated[
+        int, typer.Option(help="Simulated steps on the learned simulator.")
+    ] = 5_000,
+    store: StoreOption = DEFAULT_STORE,
 ) -> None:
     """Train a DD-OPG policy (or resume a registered one with all its stored trajectories);
     registers it as <env>-ddopg (models:/<env>-ddopg@latest is the newest version)."""
     check_tracking()
     use_prefect()
-    from pipelines.flows.train_ddopg import train_ddopg
+    from pipelines.flows.train_ddopg import Pretraining, train_ddopg
 
+    pretraining = (
+        Pretraining(pretrain_model, pretrain_steps, str(store)) if pretrain_model else None
+    )
     try:
-        outcome = train_ddopg(env, steps, seed, resume)
-    except ValueError as error:
+        outcome = train_ddopg(env, steps, seed, resume, pretraining=pretraining)
+    except (ValueError, DataError) as error:
         fail(error)
+    if pretraining is not None:
+        console.print(
+            f"learned simulator: final return {outcome['pretrain_final_return']:.1f} after "
+            f"{pretrain_steps} simulated steps; its model's data: "
+            f"{outcome['model_data_steps']} real steps",
+            highlight=False,
+            soft_wrap=True,
+        )
     console.print(
         f"{env}: first return {outcome['first_return']:.1f}, final return "
         f"{outcome['final_return']:.1f} after {outcome['env_steps']} steps "
@@ -79,4 +101,35 @@ def ddopg_command(
         f"registered {outcome['registered']}{' (champion)' if outcome['champion'] else ''}",
         highlight=False,
         soft_wrap=True,
+    )
+
+
+@app.command("record-rollouts")
+def record_rollouts_command(
+    plant: Annotated[str, typer.Option(help="The plant to excite.")] = "cartpole-lag",
+    episodes: Annotated[int, typer.Option(help="Episodes (the newest is the test split).")] = 10,
+    command_std: Annotated[
+        float, typer.Option(help="Std of the white-noise command, in the command's unit.")
+    ] = 1.0,
+    seed: Annotated[int, typer.Option(help="Seeds the plant and the noise.")] = 0,
+    history: Annotated[int, typer.Option(help="Samples of history in the dataset's protocol.")] = 4,
+    store: StoreOption = DEFAULT_STORE,
+) -> None:
+    """Record white-noise episodes of a plant at its own period as the dataset
+    <plant>-noise-seed<seed>, for 'deft bench sysid' to train on."""
+    from policies.plants import PLANTS
+
+    if plant not in PLANTS:
+        raise typer.BadParameter(f"unknown plant '{plant}' (known: {', '.join(PLANTS)})")
+    use_prefect()
+    from pipelines.flows.record_rollouts import record_rollouts
+
+    try:
+        outcome = record_rollouts(plant, str(store), episodes, command_std, seed, history)
+    except (ValueError, DataError) as error:
+        fail(error)
+    console.print(
+        f"wrote dataset {outcome['dataset']}: {outcome['episodes']} episodes, "
+        f"{outcome['steps']} steps ({outcome['seconds']:.1f} s on the plant)",
+        highlight=False,
     )

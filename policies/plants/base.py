@@ -95,3 +95,13 @@ def run_episode(
             terminated = True
             break
     return Rollout(np.array(ts), np.array(us), np.array(ys), terminated)
+
+
+def white_noise_rollouts(
+    plant: Plant, episodes: int, command_std: float, seed: int
+) -> list[Rollout]:
+    """``episodes`` episodes under commands drawn i.i.d. from ``N(0, command_std^2)`` each
+    period (clipped to the limit), seeded: identification data that excites every input."""
+    rng = np.random.default_rng(seed)
+    noise = lambda t, y: rng.normal(0.0, command_std, plant.command_limit.shape)  # noqa: E731
+    return [run_episode(plant, noise) for _ in range(episodes)]

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from policies.environments import learned_env, make_env
-from policies.plants import CartpoleLag, run_episode
+from policies.plants import run_episode
+from policies.plants.cartpole_lag import CartpoleLag
 from policies.plants.learned import LearnedPlant, check_model_fits
 from policies.recording import rollouts_dataset
 from sysid.evaluate import training_recordings
@@ -62,7 +63,7 @@ def test_the_plant_limits_end_an_episode_on_the_predicted_outputs(trained: Train
 def test_the_environment_sees_the_simulator_through_the_real_interface(
     trained: TrainedModel,
 ) -> None:
-    env, real = learned_env("cartpole-lag", trained), make_env("cartpole-lag")
+    env, real = learned_env("cartpole-lag", trained, 0.01), make_env("cartpole-lag")
     assert env.observation_space == real.observation_space
     assert env.action_space == real.action_space
     assert env.spec is None or env.spec.max_episode_steps == real.spec.max_episode_steps  # type: ignore[union-attr]
@@ -76,7 +77,9 @@ def test_the_environment_sees_the_simulator_through_the_real_interface(
         steps, done = steps + 1, terminated or truncated
     assert 1 <= steps <= 500
     with pytest.raises(ValueError, match="only cartpole-lag"):
-        learned_env("cartpole", trained)
+        learned_env("cartpole", trained, 0.01)
+    with pytest.raises(ValueError, match=r"model 'm' was trained on data sampled every 0\.02 s"):
+        learned_env("cartpole-lag", trained, 0.02, "model 'm'")
 
 
 def test_a_model_that_does_not_fit_the_plant_is_refused(trained: TrainedModel) -> None:
