@@ -22,6 +22,11 @@ class LearningCurve:
         self.steps.append(int(total_steps))
         self.returns.append(float(episode_return))
 
+    def shifted(self, steps: int) -> LearningCurve:
+        """The same episodes with ``steps`` more environment steps before them (steps spent
+        elsewhere, such as a model's training data)."""
+        return LearningCurve([s + steps for s in self.steps], list(self.returns))
+
     def smoothed(self, window: int = 5) -> NDArray[np.float64]:
         """Mean of the last ``window`` episode returns at each episode, shape ``(E,)``."""
         r = np.asarray(self.returns, dtype=np.float64)

@@ -7,7 +7,7 @@ import hashlib
 
 import numpy as np
 
-from policies.plants.base import Plant, Rollout
+from policies.plants.base import Plant, Rollout, white_noise_rollouts
 from sysid.data import Channel, Dataset, Experiment, Protocol, Provenance
 
 
@@ -43,3 +43,24 @@ def rollouts_dataset(
         description=description,
         info={"plant": plant.name},
     )
+
+
+def white_noise_dataset(
+    plant: Plant, episodes: int, command_std: float, seed: int, history: int
+) -> tuple[Dataset, list[Rollout]]:
+    """``<plant>-noise-seed<seed>``: white-noise episodes of ``plant`` at its own period
+    (:func:`policies.plants.base.white_noise_rollouts`), ``history`` samples of inputs and
+    outputs as its protocol; and the rollouts.
+
+    Raises:
+        ValueError: for fewer than 2 episodes (a train and a test split), or a std or
+            history that is not positive.
+    """
+    if episodes < 2:
+        raise ValueError(f"a rollouts dataset needs 2 episodes or more (train, test): {episodes}")
+    if command_std <= 0 or history < 1:
+        raise ValueError(f"command std {command_std} and history {history} must be positive")
+    rollouts = white_noise_rollouts(plant, episodes, command_std, seed)
+    description = f"white-noise rollouts, command std {command_std}, seed {seed}"
+    name = f"{plant.name}-noise-seed{seed}"
+    return rollouts_dataset(name, plant, rollouts, (history, history), description), rollouts

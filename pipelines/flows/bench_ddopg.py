@@ -21,26 +21,32 @@ from prefect.task_runners import ThreadPoolTaskRunner
 
 from pipelines.flows.benchmark import publish, run_jobs
 from pipelines.flows.ddopg_variants import (
+    PRETRAINED,
     SB3,
     base_algorithm,
     check_algorithms,
     ddopg_config,
+    ddopg_settings,
+    pretraining_settings,
     sb3_config,
 )
 from pipelines.flows.partial import resumable_run
 from pipelines.flows.runners import Runner, task_runner
 from pipelines.tracking.liveness import mark_stale_runs, tracked_run
 from pipelines.tracking.store import git_commit, use_tracking_store
-from policies.ddopg import Ddopg
-from policies.environments import horizon_of, make_env
+from policies.ddopg import Ddopg, pretrained
+from policies.environments import horizon_of, learned_env, make_env
 from policies.evaluation import Evaluator, default_protocol
 from policies.learning_curve import LearningCurve
+from policies.plants.cartpole_lag import CartpoleLag
+from policies.plants.learned import identify
 from policies.reinforce import train_reinforce
 from policies.sb3_baseline import train_sb3
 from sysid.reproducible import one_torch_thread
 
-SUCCESS_RETURN = {"cartpole": 95.0}
-"""Return thresholds for ``steps_to_<threshold>`` (cartpole: the issue's 95 of 100)."""
+SUCCESS_RETURN = {"cartpole": 95.0, "cartpole-lag": 475.0}
+"""Return thresholds for ``steps_to_95``: 95 % of the largest return (cartpole 100,
+cartpole-lag 500)."""
 
 
 @dataclass(frozen=True)
@@ -86,10 +92,26 @@ def train(
             curve = train_sb3(lambda: make_env(env_name), config, seed, steps, evaluator=evaluator)
         elif algorithm == "reinforce":
             curve = train_reinforce(make_env(env_name), seed, steps, evaluator=evaluator)
+        elif base_algorithm(algorithm) == PRETRAINED:
+            return _train_pretrained(env_name, algorithm, seed, steps, evaluator)
         else:
             agent = Ddopg.fresh(make_env(env_name), ddopg_config(algorithm, env_name), seed)
             curve = agent.train(steps, evaluator=evaluator)
         return curve, evaluator.curve
+
+
+def _train_pretrained(
+    env_name: str, algorithm: str, seed: int, steps: int, evaluator: Evaluator
+) -> tuple[LearningCurve, LearningCurve]:
+    """:data:`PRETRAINED`: the model's data, then the real learner, both in the real budget
+    (the curves start at the data's steps)."""
+    settings = pretraining_settings(algorithm)
+    trained, data_steps = identify(CartpoleLag(seed), seed, settings["episodes"])
+    simulator = learned_env(env_name, trained, CartpoleLag.dt)
+    config = ddopg_config("ddopg", env_name)
+    _, agent = pretrained(simulator, make_env(env_name), config, seed, settings["pretrain_steps"])
+    curve = agent.train(max(steps - data_steps, 1), evaluator=evaluator)
+    return curve.shifted(data_steps), evaluator.curve.shifted(data_steps)
 
 
 @task(task_run_name="{algorithm}-{env_name}-seed{seed}", cache_policy=NO_CACHE)
@@ -349,7 +371,7 @@ def bench_ddopg(
         "horizons": {e: horizon_of(e) for e in envs},
         "evaluation": {e: asdict(default_protocol(e)) for e in envs},
         "ddopg": {
-            f"{e}/{a}": asdict(ddopg_config(a, e))
+            f"{e}/{a}": ddopg_settings(a, e)
             for e in envs
             for a in algorithms
             if a.startswith("ddopg")

@@ -1,6 +1,7 @@
 """The policy-gradient benchmark's algorithm names, their variants, ablations and seeds.
 
-Algorithm names: ``ddopg``, ``reinforce``, ``ppo``, ``trpo``. A DD-OPG variant is written
+Algorithm names: ``ddopg``, ``ddopg-pretrained`` (on ``cartpole-lag``), ``reinforce``,
+``ppo``, ``trpo``. A DD-OPG variant is written
 ``ddopg[key=value,...]`` with :class:`~policies.ddopg.DdopgConfig` fields
 (``ddopg[n_max=5,optimizer_steps=1]``). An SB3 variant is ``ppo[tuned]`` or ``trpo[tuned]``
 (the published settings for the environment, :data:`policies.sb3_baseline.TUNED`) or
@@ -17,7 +18,38 @@ from typing import Any
 from policies.ddopg import DdopgConfig, default_config
 from policies.sb3_baseline import TUNED, Sb3Config
 
-ALGORITHMS = ("ddopg", "reinforce", "ppo", "trpo")
+ALGORITHMS = ("ddopg", "ddopg-pretrained", "reinforce", "ppo", "trpo")
+PRETRAINED = "ddopg-pretrained"
+"""DD-OPG that practises on a learned simulator first (:func:`policies.ddopg.pretrained`):
+per seed a PR-SSM of ``episodes`` white-noise episodes of the environment's plant
+(:func:`policies.plants.learned.identify`), ``pretrain_steps`` simulated steps, then the
+real environment; its curves count the model's data as real steps. Written
+``ddopg-pretrained`` (:data:`PRETRAINING`) or
+``ddopg-pretrained[episodes=5,pretrain_steps=2000]``."""
+PRETRAINING = {"episodes": 10, "pretrain_steps": 5_000}
+
+
+def pretraining_settings(algorithm: str) -> dict[str, int]:
+    """``episodes`` and ``pretrain_steps`` of a :data:`PRETRAINED` name.
+
+    Raises:
+        ValueError: for another name, an unknown setting or a value below 1.
+    """
+    base, _, rest = algorithm.partition("[")
+    if base != PRETRAINED or (rest and not rest.endswith("]")):
+        raise ValueError(f"'{algorithm}' is not a {PRETRAINED} variant")
+    settings = dict(PRETRAINING)
+    for item in filter(None, rest[:-1].split(",")):
+        key, _, value = item.partition("=")
+        if key not in PRETRAINING or not value.isdigit() or int(value) < 1:
+            raise ValueError(
+                f"'{algorithm}': {item!r} is not one of {', '.join(PRETRAINING)} set to a "
+                "positive integer"
+            )
+        settings[key] = int(value)
+    return settings
+
+
 SB3 = ("ppo", "trpo")
 THESIS_SEEDS = (404, 931, 159, 380, 858, 708, 16, 448, 136, 989)
 ABLATIONS: dict[str, list[str]] = {
@@ -56,6 +88,14 @@ def ddopg_config(algorithm: str, env: str = "cartpole") -> DdopgConfig:
         except ValueError as error:
             raise ValueError(f"'{algorithm}': {key}={value!r} is not a {kind.__name__}") from error
     return dataclasses.replace(config, **changes)
+
+
+def ddopg_settings(algorithm: str, env: str) -> dict[str, Any]:
+    """What a DD-OPG name runs with on ``env``, for the benchmark's record: its
+    configuration, and a :data:`PRETRAINED` name's pretraining settings too."""
+    if base_algorithm(algorithm) == PRETRAINED:
+        return dataclasses.asdict(ddopg_config("ddopg", env)) | pretraining_settings(algorithm)
+    return dataclasses.asdict(ddopg_config(algorithm, env))
 
 
 def base_algorithm(algorithm: str) -> str:
@@ -124,7 +164,11 @@ def check_algorithms(algorithms: list[str], envs: list[str]) -> None:
     """Raise ``ValueError`` for a name that is neither an algorithm nor a variant of one on
     every environment of ``envs``."""
     for a in algorithms:
-        if base_algorithm(a) in SB3:
+        if base_algorithm(a) == PRETRAINED:
+            pretraining_settings(a)
+            if envs != ["cartpole-lag"]:
+                raise ValueError(f"'{a}' needs a plant behind the environment: --envs cartpole-lag")
+        elif base_algorithm(a) in SB3:
             for env in envs:
                 sb3_config(a, env)
         elif a not in ALGORITHMS:

@@ -10,13 +10,8 @@ from typing import Any
 from prefect import flow
 
 from policies.plants import make_plant
-from policies.plants.base import white_noise_rollouts
-from policies.recording import rollouts_dataset
+from policies.recording import white_noise_dataset
 from sysid.data import write_dataset
-
-
-def dataset_name(plant: str, seed: int) -> str:
-    return f"{plant}-noise-seed{seed}"
 
 
 @flow(name="record-rollouts")
@@ -40,21 +35,12 @@ def record_rollouts(
         ValueError: for an unknown plant, fewer than 2 episodes, or a std or history that is
             not positive.
     """
-    if episodes < 2:
-        raise ValueError(
-            f"a rollouts dataset needs at least 2 episodes (train, test), got {episodes}"
-        )
-    if command_std <= 0 or history < 1:
-        raise ValueError(f"command std {command_std} and history {history} must be positive")
-    target = make_plant(plant, seed)
-    rollouts = white_noise_rollouts(target, episodes, command_std, seed)
-    name = dataset_name(plant, seed)
-    description = f"white-noise rollouts, command std {command_std}, seed {seed}"
-    written = write_dataset(
-        rollouts_dataset(name, target, rollouts, (history, history), description), store
+    dataset, rollouts = white_noise_dataset(
+        make_plant(plant, seed), episodes, command_std, seed, history
     )
+    written = write_dataset(dataset, store)
     return {
-        "dataset": name,
+        "dataset": dataset.name,
         "episodes": episodes,
         "steps": sum(len(r.t) for r in rollouts),
         "seconds": float(sum(r.seconds for r in rollouts)),

@@ -20,7 +20,9 @@ import torch
 from numpy.typing import NDArray
 
 from policies.plants.base import Plant, Signal
-from sysid.persistence import TrainedModel
+from policies.recording import white_noise_dataset
+from sysid.evaluate import training_recordings
+from sysid.persistence import ModelSpec, TrainedModel
 from sysid.prssm import PRSSM, SampledDynamics
 
 Limits = Callable[[NDArray[np.float64]], bool]
@@ -110,3 +112,16 @@ class LearnedPlant:
         if not np.isfinite(outputs).all():
             return measured, True  # the model left the floating-point range: the episode ends
         return measured, self.plant.outside_limits(outputs)
+
+
+def identify(
+    plant: LimitedPlant, seed: int, episodes: int = 10, command_std: float = 1.0, history: int = 4
+) -> tuple[TrainedModel, int]:
+    """A PR-SSM of ``plant`` from white-noise episodes at its own period, with the model
+    benchmark's defaults (``deft record-rollouts`` and ``deft bench sysid`` in one call, for
+    a benchmark job); returns the model and the environment steps its data took."""
+    dataset, rollouts = white_noise_dataset(plant, episodes, command_std, seed, history)
+    spec = ModelSpec.for_dataset(dataset, "prssm", seed)
+    model = spec.build()
+    model.fit(training_recordings(dataset))
+    return TrainedModel(spec, model), sum(len(r.t) for r in rollouts)

@@ -55,3 +55,36 @@ def test_ddopg_practises_on_a_registered_prssm_then_meets_the_plant(
     with pytest.raises(ValueError, match="not both"):
         train_ddopg("cartpole-lag", 10, resume=outcome["registered"],
                     pretraining=Pretraining(uri, 10, store))  # fmt: skip
+
+
+@pytest.mark.slow  # a PR-SSM of its own and DD-OPG on two environments: about a minute
+def test_the_benchmark_variant_counts_the_models_data_as_real_steps(
+    tmp_path: Path, own_tracking_store: str
+) -> None:
+    from pipelines.flows.bench_ddopg import bench_ddopg
+    from policies.plants.cartpole_lag import CartpoleLag
+    from policies.recording import white_noise_dataset
+
+    name = "ddopg-pretrained[episodes=2,pretrain_steps=50]"
+    result = bench_ddopg(["cartpole-lag"], [name], [404], 400, str(tmp_path / "b.json"))
+    (row,) = result["rows"]
+    _, rollouts = white_noise_dataset(CartpoleLag(404), 2, 1.0, 404, 4)  # the job's data
+    data_steps = sum(len(r.t) for r in rollouts)
+    curve = result["curves"][0]
+    assert curve["steps"][0] > data_steps  # the first real episode ends after the data
+    assert row["env_steps"] >= 400 and row["env_steps"] == curve["steps"][-1]
+    assert result["evaluations"][0]["steps"][0] == data_steps  # the practised policy
+
+
+def test_pretraining_names_are_checked_before_anything_runs() -> None:
+    from pipelines.flows.ddopg_variants import check_algorithms, pretraining_settings
+
+    assert pretraining_settings("ddopg-pretrained") == {"episodes": 10, "pretrain_steps": 5000}
+    assert pretraining_settings("ddopg-pretrained[pretrain_steps=200]")["pretrain_steps"] == 200
+    with pytest.raises(ValueError, match="'steps=3' is not one of episodes, pretrain_steps"):
+        pretraining_settings("ddopg-pretrained[steps=3]")
+    with pytest.raises(ValueError, match="positive integer"):
+        pretraining_settings("ddopg-pretrained[episodes=0]")
+    with pytest.raises(ValueError, match="needs a plant behind the environment"):
+        check_algorithms(["ddopg-pretrained"], ["cartpole"])
+    check_algorithms(["ddopg", "ddopg-pretrained"], ["cartpole-lag"])
