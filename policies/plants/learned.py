@@ -12,7 +12,6 @@ episode ends where the noise-free predicted outputs leave the plant's safety lim
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
@@ -24,10 +23,6 @@ from policies.recording import white_noise_dataset
 from sysid.evaluate import training_recordings
 from sysid.persistence import ModelSpec, TrainedModel
 from sysid.prssm import PRSSM, SampledDynamics
-
-Limits = Callable[[NDArray[np.float64]], bool]
-"""``y (Dy,) -> whether the outputs are outside the safety limits``."""
-
 
 class LimitedPlant(Plant, Protocol):
     """A plant that says where its safety limits are."""
