@@ -24,6 +24,7 @@ from sysid.evaluate import training_recordings
 from sysid.persistence import ModelSpec, TrainedModel
 from sysid.prssm import PRSSM, SampledDynamics
 
+
 class LimitedPlant(Plant, Protocol):
     """A plant that says where its safety limits are."""
 
