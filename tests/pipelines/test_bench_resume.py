@@ -71,8 +71,17 @@ def _kill_after_first_row(args: list[str], partial: Path, timeout: float = 180.0
 
 @contextmanager
 def interrupt_when(condition: Callable[[], bool]) -> Iterator[None]:
-    """SIGINT this process (what Ctrl-C does) once ``condition()`` holds, polled meanwhile."""
+    """SIGINT this process (what Ctrl-C does) once ``condition()`` holds, polled meanwhile.
+
+    SIGINT raises ``KeyboardInterrupt`` through a handler of the test's own, as under
+    ``deft`` (:func:`pipelines.runtime.processes.install_signal_handlers`): Python's default
+    handler lets an ``asyncio.run`` in the main thread take SIGINT over and only cancel its
+    task.
+    """
     done = threading.Event()
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
 
     def watch() -> None:
         while not done.is_set():
@@ -81,6 +90,7 @@ def interrupt_when(condition: Callable[[], bool]) -> Iterator[None]:
                 return
             time.sleep(0.02)
 
+    previous = signal.signal(signal.SIGINT, interrupt)
     watcher = threading.Thread(target=watch, daemon=True)
     watcher.start()
     try:
@@ -88,6 +98,7 @@ def interrupt_when(condition: Callable[[], bool]) -> Iterator[None]:
     finally:
         done.set()
         watcher.join()
+        signal.signal(signal.SIGINT, previous)
 
 
 def _runs(name: str, status: str | None = None) -> list[Run]:
