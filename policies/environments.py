@@ -110,9 +110,7 @@ def make_env(name: str, horizon: int | None = None) -> gym.Env[Any, Any]:
         ValueError: for an unknown name, a horizon below 1, or an environment whose action
             space is not a continuous box.
     """
-    steps = horizon_of(name) if horizon is None else horizon
-    if steps < 1:
-        raise ValueError(f"environment '{name}': the horizon must be at least 1 step, got {steps}")
+    steps = _steps(name, horizon)
     if name == "cartpole-lag":
         inner: gym.Env[Any, Any] = CartpoleLagEnv()
     else:
@@ -120,6 +118,14 @@ def make_env(name: str, horizon: int | None = None) -> gym.Env[Any, Any]:
         inner = gym.make(gym_id).unwrapped
     check_continuous(inner, name)
     return TimeLimit(inner, max_episode_steps=steps)
+
+
+def _steps(name: str, horizon: int | None) -> int:
+    """The episode length: ``horizon``, by default :func:`horizon_of` ``name``; at least 1."""
+    steps = horizon_of(name) if horizon is None else horizon
+    if steps < 1:
+        raise ValueError(f"environment '{name}': the horizon must be at least 1 step, got {steps}")
+    return steps
 
 
 def learned_env(
@@ -148,8 +154,9 @@ def learned_env(
             "plant's measurements"
         )
     check_model_fits(trained, CartpoleLag(), data_dt, model_name)
+    steps = _steps(name, horizon)
     inner = CartpoleLagEnv(lambda seed: LearnedPlant(trained, CartpoleLag(seed), seed))
-    return TimeLimit(inner, max_episode_steps=horizon_of(name) if horizon is None else horizon)
+    return TimeLimit(inner, max_episode_steps=steps)
 
 
 def check_continuous(env: gym.Env[Any, Any], name: str) -> None:
