@@ -14,6 +14,7 @@ from pipelines.cli.common import (
     StoreOption,
     WorkersOption,
     app,
+    check_plant,
     check_runner,
     check_tracking,
     console,
@@ -161,10 +162,8 @@ def bench_speed_command(
 def _check_pilco_plant(plant: str) -> None:
     """Refuse a plant that is unknown or has no PILCO-PID problem."""
     from policies.pilco_pid import default_config
-    from policies.plants import PLANTS
 
-    if plant not in PLANTS:
-        raise typer.BadParameter(f"unknown plant '{plant}' (known: {', '.join(PLANTS)})")
+    check_plant(plant)
     try:
         default_config(plant)
     except ValueError as error:

@@ -32,6 +32,14 @@ ResumeOption = Annotated[
 ]
 
 
+def check_plant(plant: str) -> None:
+    """Refuse an unknown plant name as a usage error."""
+    from policies.plants import PLANTS
+
+    if plant not in PLANTS:
+        raise typer.BadParameter(f"unknown plant '{plant}' (known: {', '.join(PLANTS)})")
+
+
 def check_runner(runner: str) -> None:
     """Refuse a runner other than ``sequential`` or ``dask``."""
     if runner not in ("sequential", "dask"):

@@ -6,7 +6,15 @@ from typing import Annotated
 
 import typer
 
-from pipelines.cli.common import StoreOption, app, check_tracking, console, fail, use_prefect
+from pipelines.cli.common import (
+    StoreOption,
+    app,
+    check_plant,
+    check_tracking,
+    console,
+    fail,
+    use_prefect,
+)
 from pipelines.runtime.config import DEFAULT_STORE
 from sysid.data import DataError
 
@@ -30,10 +38,7 @@ def tune_pid_command(
 ) -> None:
     """PILCO-PID from a registered dynamics model and the rollouts it was trained on (no
     random rollouts); registers each iteration's models."""
-    from policies.plants import PLANTS
-
-    if plant not in PLANTS:
-        raise typer.BadParameter(f"unknown plant '{plant}' (known: {', '.join(PLANTS)})")
+    check_plant(plant)
     check_tracking()
     use_prefect()
     from pipelines.flows.tune_pid import tune_pid
@@ -117,10 +122,7 @@ def record_rollouts_command(
 ) -> None:
     """Record white-noise episodes of a plant at its own period as the dataset
     <plant>-noise-seed<seed>, for 'deft bench sysid' to train on."""
-    from policies.plants import PLANTS
-
-    if plant not in PLANTS:
-        raise typer.BadParameter(f"unknown plant '{plant}' (known: {', '.join(PLANTS)})")
+    check_plant(plant)
     use_prefect()
     from pipelines.flows.record_rollouts import record_rollouts
 
