@@ -114,7 +114,8 @@ def pid_feedback(
         error_index: the controlled outputs (``De``).
         output_dim: ``Dy``.
         dt: controller period, s.
-        goal: desired controlled outputs per step, ``(H, De)``.
+        goal: desired controlled outputs per step, ``(H, De)``, or per loop of a batch
+            ``(K, H, De)``.
         limit: command limits ``(Du,)``, or ``None``.
     """
     de, dtype = len(error_index), goal.dtype
@@ -130,7 +131,7 @@ def pid_feedback(
         offset=goal @ now.T,
         memory_transition=torch.cat([torch.cat([zeros, zeros], 1), torch.cat([zeros, eye], 1)]),
         memory_input=torch.cat([-pick, -dt * pick]),
-        memory_offset=torch.cat([goal, dt * goal], 1),
+        memory_offset=torch.cat([goal, dt * goal], -1),
         limit=limit,
     )
 

@@ -24,6 +24,7 @@ Shapes: ``Dy`` outputs, ``Du`` commands, ``De`` controlled outputs (``error_inde
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -68,16 +69,17 @@ class ClosedLoopSetup:
 
 @dataclass(frozen=True)
 class ClosedLoopPrediction:
-    """Marginals along the horizon."""
+    """Marginals along the horizon, per pair of a start and a goal trajectory (a leading
+    ``K``) or of the one pair."""
 
     y_mean: Tensor
-    """``(H + 1, Dy)``, the first row the start."""
+    """``(K, H + 1, Dy)``, the first row the start."""
     y_var: Tensor
     u_mean: Tensor
-    """``(H, Du)``."""
+    """``(K, H, Du)``."""
     u_var: Tensor
     cost: Tensor
-    """Expected cost per step ``(H,)``."""
+    """Expected cost per step ``(K, H)``."""
 
 
 def predict(
@@ -89,34 +91,42 @@ def predict(
     window_var: Tensor | None = None,
     max_var: float = 1e4,
 ) -> ClosedLoopPrediction:
-    """Closed-loop moments over ``H = goal.shape[0]`` steps.
+    """Closed-loop moments over ``H = goal.shape[-2]`` steps from ``K`` pairs of a start
+    distribution and a goal trajectory at once (thesis eqs. 51-54: the policy search sums
+    their expected costs), one batched propagation; without the leading ``K`` the one pair's,
+    without it in the result too.
 
     Args:
         setup: the problem.
         theta: gains ``(P,)``.
-        y_window: the last ``L_y`` measured outputs, newest first, ``(L_y, Dy)``.
-        u_window: the last ``L_u - 1`` commands, newest first, ``(L_u - 1, Du)``.
-        goal: desired controlled outputs per step, ``(H, De)`` (``goal[0]`` now).
-        window_var: variance of the start ``y_0``, ``(Dy,)``, one draw shared by every lag of
-            the window (default: the sensor noise).
-        max_var: a state variance beyond which the prediction counts as lost: later steps
-            cost 1 and their moments are reported as ``inf``.
+        y_window: the last ``L_y`` measured outputs, newest first, ``(K, L_y, Dy)``.
+        u_window: the last ``L_u - 1`` commands, newest first, ``(K, L_u - 1, Du)``.
+        goal: desired controlled outputs per step, ``(K, H, De)`` (``goal[:, 0]`` now).
+        window_var: variance of the start ``y_0``, ``(K, Dy)``, one draw shared by every lag
+            of the window (default: the sensor noise).
+        max_var: a state variance beyond which a pair's prediction counts as lost: its later
+            steps cost 1 and their moments are reported as ``inf``.
 
     Returns:
         Predicted outputs, commands and the expected cost per step.
     """
+    single = y_window.ndim == 2
+    if single:
+        y_window, u_window, goal = y_window[None], u_window[None], goal[None]
+        window_var = None if window_var is None else window_var[None]
     dy, du, de = setup.output_dim, setup.input_dim, len(setup.error_index)
     ly, lu = setup.history_y, setup.history_u
+    pairs, horizon = int(goal.shape[0]), int(goal.shape[1])
     if lu < 1:
         raise ValueError("the commands must enter the model: L_u >= 1")
-    if y_window.shape != (ly, dy) or u_window.shape != (lu - 1, du):
+    if y_window.shape != (pairs, ly, dy) or u_window.shape != (pairs, lu - 1, du):
         raise ValueError(
             f"windows {tuple(y_window.shape)}, {tuple(u_window.shape)} do not fit "
-            f"L_y={ly}, L_u={lu}, Dy={dy}, Du={du}"
+            f"K={pairs}, L_y={ly}, L_u={lu}, Dy={dy}, Du={du}"
         )
     ny, nu = ly * dy, (lu - 1) * du
     f64 = torch.float64
-    var = setup.noise if window_var is None else window_var
+    var = setup.noise.expand(pairs, dy) if window_var is None else window_var
     index = list(setup.error_index)
     # s_0 is linear in one draw of the start y_0 ~ N(y_window[0], diag(var)): the plant starts
     # at rest, so every lag of the window is that draw (fully correlated), the past commands
@@ -124,32 +134,45 @@ def predict(
     start = torch.zeros(ny + nu + 2 * de, dy, dtype=f64)
     start[:ny] = torch.eye(dy, dtype=f64).repeat(ly, 1)
     start[ny + nu : ny + nu + de] = -torch.eye(dy, dtype=f64)[index]
-    e0 = goal[0] - y_window[0, index]
-    mean = torch.cat([y_window.reshape(-1), u_window.reshape(-1), e0, torch.zeros(de, dtype=f64)])
+    e0 = goal[:, 0] - y_window[:, 0, index]
+    mean = torch.cat([y_window.reshape(pairs, -1), u_window.reshape(pairs, -1), e0,
+                      torch.zeros(pairs, de, dtype=f64)], -1)  # fmt: skip
     feedback = pid_feedback(setup.structure, theta, setup.error_index, dy, setup.dt, goal,
                             setup.limit)  # fmt: skip
     loop = closed_loop(
-        setup.step, feedback, mean, start @ torch.diag(var) @ start.T, goal.shape[0],
+        setup.step, feedback, mean, (start * var[:, None, :]) @ start.T, horizon,
         history_y=ly, history_u=lu, feedback_noise=setup.noise,
         output_noise=torch.zeros_like(setup.noise), max_var=max_var,
     )  # fmt: skip
     # the cost of (e_{t+1}, u_t) (eq. 55): e_{t+1} = g_{t+1} - P x_{t+1}
-    steps = goal.shape[0] if loop.lost_from is None else loop.lost_from
     cost_map = torch.block_diag(-torch.eye(dy, dtype=f64)[index], torch.eye(du, dtype=f64))  # type: ignore[no-untyped-call]
-    next_goal = torch.cat([goal[1:], goal[-1:]])[:steps]
-    c_mean = loop.next_mean[:steps] @ cost_map.T
-    c_mean = c_mean + torch.cat([next_goal, torch.zeros(steps, du, dtype=f64)], 1)
-    c_cov = cost_map @ loop.next_cov[:steps] @ cost_map.T
+    next_goal = torch.cat([goal[:, 1:], goal[:, -1:]], 1)
+    c_mean = loop.next_mean @ cost_map.T
+    c_mean = c_mean + torch.cat([next_goal, torch.zeros(pairs, horizon, du, dtype=f64)], -1)
+    c_cov = cost_map @ loop.next_cov @ cost_map.T
     weight = torch.block_diag(setup.error_weight, setup.command_weight)  # type: ignore[no-untyped-call]
-    cost = expected_saturating_cost(c_mean, c_cov, torch.zeros_like(c_mean), weight)
-    if not (finite := torch.isfinite(cost)).all():
+    steps = torch.tensor([horizon if k is None else k for k in loop.lost_from])
+    kept = torch.arange(horizon)[None] < steps[:, None]  # (K, H)
+
+    def expected_cost(kept: Tensor) -> Tensor:
+        # lost steps' moments are inf: replaced before the expectation, so that neither the
+        # cost nor its gradient sees them
+        safe_mean = torch.where(kept[..., None], c_mean, 0.0)
+        safe_cov = torch.where(kept[..., None, None], c_cov, torch.eye(de + du, dtype=f64))
+        return expected_saturating_cost(safe_mean, safe_cov, torch.zeros_like(c_mean), weight)
+
+    cost = expected_cost(kept)
+    if not (finite := torch.isfinite(cost) | ~kept).all():
         # a covariance left indefinite by rounding has no expected cost: lost from there,
-        # recomputed without those steps (their NaN would reach the gradient through a slice)
-        steps = int((~finite).nonzero()[0, 0])
-        cost = expected_saturating_cost(
-            c_mean[:steps], c_cov[:steps], torch.zeros_like(c_mean[:steps]), weight
-        )
+        # recomputed without those steps (their NaN would reach the gradient)
+        kept = kept & (torch.cumsum((~finite).long(), 1) == 0)
+        cost = expected_cost(kept)
     # lost: every later step costs 1 (the saturating cost's limit) instead of overflowing
     # the moments of an unstable closed loop into NaN
-    cost = torch.cat([cost, torch.ones(goal.shape[0] - steps, dtype=f64)])
-    return ClosedLoopPrediction(loop.x_mean, loop.x_var, loop.u_mean, loop.u_var, cost)
+    cost = torch.where(kept, cost, 1.0)
+    out = ClosedLoopPrediction(loop.x_mean, loop.x_var, loop.u_mean, loop.u_var, cost)
+    if single:
+        return ClosedLoopPrediction(
+            **{f.name: getattr(out, f.name)[0] for f in dataclasses.fields(out)}
+        )
+    return out

@@ -48,14 +48,15 @@ def clip_moments(mean: Tensor, cov: Tensor, limit: Tensor) -> tuple[Tensor, Tens
     matrix stays positive semi-definite since ``Var(clip u_i) >= C_i^2 Var(u_i)``).
 
     Args:
-        mean: ``(Du,)``.
-        cov: ``(Du, Du)``.
+        mean: ``(..., Du)``.
+        cov: ``(..., Du, Du)``.
         limit: ``(Du,)``.
 
     Returns:
-        Mean ``(Du,)``, covariance ``(Du, Du)`` of the clipped command, and ``C`` ``(Du, Du)``.
+        Mean ``(..., Du)``, covariance ``(..., Du, Du)`` of the clipped command, and ``C``
+        ``(..., Du, Du)``.
     """
-    var = torch.diagonal(cov)
+    var = cov.diagonal(dim1=-2, dim2=-1)
     # a floor far below any command's resolution keeps a deterministic command finite
     sd = torch.sqrt(var.clamp_min(0.0) + (1e-12 * limit) ** 2)
     a, b = (-limit - mean) / sd, (limit - mean) / sd
@@ -66,10 +67,16 @@ def clip_moments(mean: Tensor, cov: Tensor, limit: Tensor) -> tuple[Tensor, Tens
     z_square = a * a * below + b * b * above + inside + a * pdf_a - b * pdf_b
     out_mean = mean + sd * z_mean
     out_var = sd * sd * (z_square - z_mean * z_mean).clamp_min(0.0)
-    factor = torch.diag(inside)
+    factor = torch.diag_embed(inside)
     out_cov = factor @ cov @ factor
-    out_cov = out_cov - torch.diag(out_cov.diagonal()) + torch.diag(out_var)
+    out_cov = out_cov - torch.diag_embed(out_cov.diagonal(dim1=-2, dim2=-1))
+    out_cov = out_cov + torch.diag_embed(out_var)
     return out_mean, out_cov, factor
+
+
+def _at(value: Tensor, t: int) -> Tensor:
+    """Step ``t``'s row of ``(D,)`` (every step), ``(H, D)`` or per loop ``(K, H, D)``."""
+    return value[..., t, :] if value.ndim >= 2 else value
 
 
 @dataclass(frozen=True)
@@ -83,13 +90,14 @@ class LinearFeedback:
     output_gain: Tensor
     """``F_y``, ``(Du, Dy)``."""
     offset: Tensor
-    """``f_t``: ``(Du,)`` for every step, or ``(H, Du)`` one row per step."""
+    """``f_t``: ``(Du,)`` for every step, ``(H, Du)`` one row per step, or ``(K, H, Du)``
+    per loop of a batch (each loop its own goal)."""
     memory_transition: Tensor
     """``A_c``, ``(M, M)``."""
     memory_input: Tensor
     """``A_y``, ``(M, Dy)``."""
     memory_offset: Tensor
-    """``a_t``: ``(M,)`` or ``(H, M)``."""
+    """``a_t``: ``(M,)``, ``(H, M)`` or ``(K, H, M)``."""
     limit: Tensor | None = None
     """Command limits ``(Du,)``; ``None``: unclipped."""
 
@@ -109,28 +117,28 @@ class LinearFeedback:
         return int(self.memory_transition.shape[0])
 
     def offsets(self, t: int) -> tuple[Tensor, Tensor]:
-        """``(f_t, a_t)``."""
-        f, a = self.offset, self.memory_offset
-        return (f[t] if f.ndim == 2 else f), (a[t] if a.ndim == 2 else a)
+        """``(f_t, a_t)``: ``(Du,)`` and ``(M,)``, or per loop ``(K, Du)`` and ``(K, M)``."""
+        return _at(self.offset, t), _at(self.memory_offset, t)
 
 
 @dataclass(frozen=True)
 class ClosedLoopMoments:
-    """Marginals along ``H`` closed-loop steps; rows from ``lost_from`` on are ``inf``."""
+    """Marginals along ``H`` closed-loop steps of ``K`` loops propagated together; a loop's
+    rows from its ``lost_from`` on are ``inf``."""
 
     x_mean: Tensor
-    """Model outputs ``(H + 1, Dy)``, the first row the start's ``x_t``."""
+    """Model outputs ``(K, H + 1, Dy)``, the first row the start's ``x_t``."""
     x_var: Tensor
     u_mean: Tensor
-    """Commands ``(H, Du)``."""
+    """Commands ``(K, H, Du)``."""
     u_var: Tensor
     next_mean: Tensor
-    """Joint mean of ``(x_{t+1}, u_t)`` per step, ``(H, Dy + Du)``."""
+    """Joint mean of ``(x_{t+1}, u_t)`` per step, ``(K, H, Dy + Du)``."""
     next_cov: Tensor
-    """Their joint covariance, ``(H, Dy + Du, Dy + Du)``."""
-    lost_from: int | None
-    """The first step whose state variance left ``max_var`` (or was not finite) or whose
-    moments could not be computed (a covariance no jitter makes positive definite), or
+    """Their joint covariance, ``(K, H, Dy + Du, Dy + Du)``."""
+    lost_from: tuple[int | None, ...]
+    """Per loop, the first step whose state variance left ``max_var`` (or was not finite) or
+    whose moments could not be computed (a covariance no jitter makes positive definite), or
     ``None``."""
 
 
@@ -143,10 +151,15 @@ def _selection(columns: list[int], size: int, dtype: torch.dtype) -> Tensor:
 def _joined(
     mean: Tensor, cov: Tensor, new_mean: Tensor, new_cov: Tensor, cross: Tensor
 ) -> tuple[Tensor, Tensor]:
-    """The joint of ``(w, z)`` from ``w``'s moments, ``z``'s and ``Cov(w, z)``."""
-    return torch.cat([mean, new_mean]), torch.cat(
-        [torch.cat([cov, cross], 1), torch.cat([cross.T, new_cov], 1)]
+    """The joint of ``(w, z)`` from ``w``'s moments ``(K, a)``, ``(K, a, a)``, ``z``'s
+    ``(K, b)``, ``(K, b, b)`` and ``Cov(w, z)`` ``(K, a, b)``."""
+    return torch.cat([mean, new_mean], -1), torch.cat(
+        [torch.cat([cov, cross], -1), torch.cat([cross.mT, new_cov], -1)], -2
     )
+
+
+def _symmetric(cov: Tensor) -> Tensor:
+    return (cov + cov.mT) / 2
 
 
 def closed_loop(
@@ -163,13 +176,15 @@ def closed_loop(
     given_commands: Tensor | None = None,
     max_var: float = math.inf,
 ) -> ClosedLoopMoments:
-    """Propagate the loop of the module docstring over ``steps`` steps.
+    """Propagate ``K`` loops of the module docstring over ``steps`` steps, batched: one
+    controller and model, each loop its own start and (through the feedback's offsets) its
+    own goal. A lost loop leaves the batch; the others go on exactly as they would alone.
 
     Args:
         step: the model's one-step moments in gain form.
-        feedback: the controller.
-        start_mean: ``s_0`` ``(n,)``, ``n = L_y Dy + (L_u - 1) Du + M``.
-        start_cov: ``(n, n)``.
+        feedback: the controller; its offsets ``(D,)``, ``(H, D)`` or per loop ``(K, H, D)``.
+        start_mean: ``s_0`` ``(K, n)``, ``n = L_y Dy + (L_u - 1) Du + M``.
+        start_cov: ``(K, n, n)``.
         steps: ``H``.
         history_y: ``L_y``.
         history_u: ``L_u`` (at least 1: the commands enter the model).
@@ -177,9 +192,10 @@ def closed_loop(
             (GP-NARX: observation noise; MSGP: process noise), ``(Dy,)``.
         output_noise: the measurement's noise ``R`` on top of ``x`` (MSGP: observation
             noise; GP-NARX: zero), ``(Dy,)``.
-        given_commands: the first ``K`` commands, known (a recording's, open loop),
-            ``(K, Du)``; the controller's memory still follows the measurements.
-        max_var: a state variance beyond which the loop counts as lost (the later rows are
+        given_commands: the first ``G`` commands, known (a recording's, open loop),
+            ``(G, Du)`` or ``(K, G, Du)``; the controller's memory still follows the
+            measurements.
+        max_var: a state variance beyond which a loop counts as lost (its later rows are
             ``inf``, not NaN from an unstable closed loop).
 
     Returns:
@@ -192,13 +208,15 @@ def closed_loop(
         raise ValueError("the commands must enter the model: L_u >= 1")
     ny, nu = history_y * dy, (history_u - 1) * du
     n = ny + nu + mem
-    if start_mean.shape != (n,) or start_cov.shape != (n, n):
+    loops = int(start_mean.shape[0]) if start_mean.ndim == 2 else 0
+    if start_mean.shape != (loops, n) or start_cov.shape != (loops, n, n) or not loops:
         raise ValueError(
             f"start {tuple(start_mean.shape)}, {tuple(start_cov.shape)} does not fit "
-            f"L_y={history_y}, L_u={history_u}, Dy={dy}, Du={du}, M={mem}"
+            f"(K, n), (K, n, n) with n from L_y={history_y}, L_u={history_u}, Dy={dy}, "
+            f"Du={du}, M={mem}"
         )
     dtype = start_mean.dtype
-    given = 0 if given_commands is None else int(given_commands.shape[0])
+    given = 0 if given_commands is None else int(given_commands.shape[-2])
     # the joint before the command, J = (s_t, v_t), and the maps out of it
     nj = n + dy
     y_map = _selection(list(range(dy)), nj, dtype) + _selection(list(range(n, nj)), nj, dtype)
@@ -217,67 +235,93 @@ def closed_loop(
     report = _selection(list(range(nj + du, size)) + list(range(nj, nj + du)), size, dtype)
     noise_cov = torch.diag(output_noise)
     feedback_cov = torch.diag(feedback_noise)
-    mean, cov = start_mean, start_cov
-    x_means, x_vars = [mean[:dy]], [cov.diagonal()[:dy]]
-    u_means: list[Tensor] = []
-    u_vars: list[Tensor] = []
-    next_means: list[Tensor] = []
-    next_covs: list[Tensor] = []
-    lost_from = None
-    for t in range(steps):
-        f_t, a_t = feedback.offsets(t)
-        j_mean = torch.cat([mean, mean.new_zeros(dy)])
-        j_cov = torch.block_diag(cov, noise_cov)  # type: ignore[no-untyped-call]
+
+    def advance(rows: Tensor, mean: Tensor, cov: Tensor, t: int) -> tuple[Tensor, ...]:
+        """Step ``t`` of the loops ``rows`` from their state ``(A, n)``, ``(A, n, n)``."""
+        a = int(rows.shape[0])
+        f_t, a_t = (v.expand(loops, -1)[rows] for v in feedback.offsets(t))
+        j_mean = torch.cat([mean, mean.new_zeros(a, dy)], -1)
+        j_cov = torch.cat(
+            [torch.cat([cov, cov.new_zeros(a, n, dy)], -1),
+             torch.cat([cov.new_zeros(a, dy, n), noise_cov.expand(a, dy, dy)], -1)], -2
+        )  # fmt: skip
         if t < given:
             assert given_commands is not None
-            u_mean, u_cov = given_commands[t], j_cov.new_zeros(du, du)
-            su = j_cov.new_zeros(nj, du)
+            u_mean = _at(given_commands, t).expand(loops, -1)[rows]
+            u_cov, su = j_cov.new_zeros(a, du, du), j_cov.new_zeros(a, nj, du)
         else:
-            pre_mean = pre_map @ j_mean + f_t
+            pre_mean = j_mean @ pre_map.T + f_t
             pre_cov = pre_map @ j_cov @ pre_map.T
-            jac = torch.eye(du, dtype=dtype)
+            jac = torch.eye(du, dtype=dtype).expand(a, du, du)
             u_mean, u_cov = pre_mean, pre_cov
             if feedback.limit is not None:
                 u_mean, u_cov, jac = clip_moments(pre_mean, pre_cov, feedback.limit)
             su = j_cov @ pre_map.T @ jac  # Cov(J, u_t)
         a_mean, a_cov = _joined(j_mean, j_cov, u_mean, u_cov, su)
-        r_mean, r_cov = regressor @ a_mean, regressor @ a_cov @ regressor.T
+        r_mean, r_cov = a_mean @ regressor.T, regressor @ a_cov @ regressor.T
+        x_mean, x_cov, gain = step(r_mean, _symmetric(r_cov))
+        x_cov = _symmetric(x_cov) + feedback_cov
+        cross = a_cov @ regressor.T @ gain  # Cov((J, u_t), x_{t+1})
+        f_mean, f_cov = _joined(a_mean, a_cov, x_mean, x_cov, cross)
+        offset = torch.cat([mean.new_zeros(a, ny + nu), a_t], -1)
+        return (
+            x_mean, x_cov.diagonal(dim1=-2, dim2=-1), u_mean, u_cov.diagonal(dim1=-2, dim2=-1),
+            f_mean @ report.T, report @ f_cov @ report.T,
+            f_mean @ to_next.T + offset, _symmetric(to_next @ f_cov @ to_next.T),
+        )  # fmt: skip
+
+    def fails_alone(k: int, mean: Tensor, cov: Tensor, t: int) -> bool:
         try:
-            x_mean, x_cov, gain = step(r_mean[None], ((r_cov + r_cov.T) / 2)[None])
-        except NotPositiveDefinite:  # rounding made the state's covariance indefinite
-            lost_from = t
+            out = advance(torch.tensor([k]), mean[k : k + 1], cov[k : k + 1], t)
+        except NotPositiveDefinite:
+            return True
+        return not (torch.isfinite(out[4]).all() and torch.isfinite(out[5]).all())
+
+    mean, cov = start_mean, start_cov
+    lost_from: list[int | None] = [None] * loops
+    records: list[list[Tensor]] = [[] for _ in range(6)]  # x mean, var, u mean, var, next
+    widths = ((dy,), (dy,), (du,), (du,), (dy + du,), (dy + du, dy + du))
+    for t in range(steps):
+        rows = torch.tensor([k for k in range(loops) if lost_from[k] is None], dtype=torch.long)
+        if not len(rows):
             break
-        x_cov = (x_cov[0] + x_cov[0].T) / 2 + feedback_cov
-        cross = a_cov @ regressor.T @ gain[0]  # Cov((J, u_t), x_{t+1})
-        f_mean, f_cov = _joined(a_mean, a_cov, x_mean[0], x_cov, cross)
-        offset = torch.cat([mean.new_zeros(ny + nu), a_t])
-        next_mean, next_cov = report @ f_mean, report @ f_cov @ report.T
-        if not (torch.isfinite(next_mean).all() and torch.isfinite(next_cov).all()):
-            lost_from = t  # this step's own moments overflowed: none of it is kept
+        while True:
+            try:
+                out = advance(rows, mean[rows], cov[rows], t)
+                finite = torch.isfinite(out[4]).all(-1) & torch.isfinite(out[5]).flatten(1).all(-1)
+                failing = [int(k) for k, ok in zip(rows, finite, strict=True) if not ok]
+            except NotPositiveDefinite:  # rounding made some state's covariance indefinite
+                failing = [int(k) for k in rows if fails_alone(int(k), mean, cov, t)]
+                if not failing:
+                    raise
+            if not failing:
+                break
+            # these loops' own moments at step t overflowed or could not be computed: none of
+            # it is kept, and the others' step is recomputed without them (no inf in the graph)
+            for k in failing:
+                lost_from[k] = t
+            rows = torch.tensor([k for k in rows.tolist() if k not in failing], dtype=torch.long)
+            if not len(rows):
+                break
+        if not len(rows):
             break
-        mean = to_next @ f_mean + offset
-        cov = to_next @ f_cov @ to_next.T
-        cov = (cov + cov.T) / 2
-        x_means.append(x_mean[0])
-        x_vars.append(x_cov.diagonal())
-        u_means.append(u_mean)
-        u_vars.append(u_cov.diagonal())
-        next_means.append(next_mean)
-        next_covs.append(next_cov)
-        if not (torch.isfinite(cov).all() and cov.diagonal().max() < max_var):
-            lost_from = t + 1
-            break
-    missing = steps - len(u_means)
-    if missing:
-        x_lost = torch.full((dy,), math.inf, dtype=dtype)
-        u_lost = torch.full((du,), math.inf, dtype=dtype)
-        x_means += [x_lost] * missing
-        x_vars += [x_lost] * missing
-        u_means += [u_lost] * missing
-        u_vars += [u_lost] * missing
-        next_means += [torch.full((dy + du,), math.inf, dtype=dtype)] * missing
-        next_covs += [torch.full((dy + du, dy + du), math.inf, dtype=dtype)] * missing
+        for record, value, width in zip(records, out[:6], widths, strict=True):
+            full = value.new_full((loops, *width), math.inf)
+            record.append(full.index_copy(0, rows, value))
+        mean, cov = mean.index_copy(0, rows, out[6]), cov.index_copy(0, rows, out[7])
+        spread = cov[rows].diagonal(dim1=-2, dim2=-1)
+        healthy = torch.isfinite(cov[rows]).flatten(1).all(-1) & (spread.max(-1).values < max_var)
+        for k, ok in zip(rows.tolist(), healthy.tolist(), strict=True):
+            if not ok:
+                lost_from[k] = t + 1
+    for record, width in zip(records, widths, strict=True):
+        record += [start_mean.new_full((loops, *width), math.inf)] * (steps - len(record))
+    x_mean, x_var, u_mean, u_var, next_mean, next_cov = (
+        torch.stack(r, 1) if r else start_mean.new_zeros(loops, 0, *w)
+        for r, w in zip(records, widths, strict=True)
+    )
     return ClosedLoopMoments(
-        torch.stack(x_means), torch.stack(x_vars), torch.stack(u_means), torch.stack(u_vars),
-        torch.stack(next_means), torch.stack(next_covs), lost_from,
+        torch.cat([start_mean[:, None, :dy], x_mean], 1),
+        torch.cat([start_cov.diagonal(dim1=-2, dim2=-1)[:, None, :dy], x_var], 1),
+        u_mean, u_var, next_mean, next_cov, tuple(lost_from),
     )  # fmt: skip

@@ -306,7 +306,7 @@ class MSGP(LocalParamModule):
             torch.zeros(commands.numel(), commands.numel(), dtype=u.dtype),
         )
         loop = closed_loop(
-            gp_step(posterior), policy, torch.cat([window, commands]), start_cov,
+            gp_step(posterior), policy, torch.cat([window, commands])[None], start_cov[None],
             u.shape[0] - lag, history_y=ly, history_u=lu, feedback_noise=self.process_noise,
             output_noise=self.obs_noise, given_commands=u[lag - 1 : lag],
         )  # fmt: skip
@@ -314,11 +314,11 @@ class MSGP(LocalParamModule):
         cov = torch.cat(
             [
                 torch.diag(self.obs_noise).expand(lag, dy, dy),
-                loop.next_cov[:, :dy, :dy] + torch.diag(self.obs_noise),
+                loop.next_cov[0, :, :dy, :dy] + torch.diag(self.obs_noise),
             ]
         )
         return Predictive(
-            mean=torch.cat([y_init, loop.x_mean[1:]]),
+            mean=torch.cat([y_init, loop.x_mean[0, 1:]]),
             var=cov.diagonal(dim1=1, dim2=2),
             cov=cov,
         )

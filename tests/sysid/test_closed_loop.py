@@ -3,6 +3,8 @@ moments, and a linear plant under a linear feedback, exact."""
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
@@ -61,6 +63,14 @@ def test_clip_moments_gradients_match_finite_differences() -> None:
     )
 
 
+def _one(step, feedback, start_mean, start_cov, steps, **options):  # type: ignore[no-untyped-def]
+    """One loop through the batched :func:`closed_loop`: its fields without the leading K."""
+    out = closed_loop(step, feedback, start_mean[None], start_cov[None], steps, **options)
+    fields = {f: getattr(out, f)[0] for f in ("x_mean", "x_var", "u_mean", "u_var", "next_mean",
+                                              "next_cov", "lost_from")}  # fmt: skip
+    return SimpleNamespace(**fields)
+
+
 def _linear_step(weights: torch.Tensor):  # type: ignore[no-untyped-def]
     """x_{t+1} = r @ weights: a linear model in gain form."""
 
@@ -76,7 +86,7 @@ def test_a_linear_loop_with_measurement_noise_is_exact() -> None:
     + (b k)^2 R + Q; the first command is given."""
     a, b, k, k0, q, r = 0.9, 0.5, -0.6, 0.1, 0.01, 0.04
     feedback = LinearFeedback.static(torch.tensor([[k]], dtype=F64), torch.tensor([k0], dtype=F64))
-    out = closed_loop(
+    out = _one(
         _linear_step(torch.tensor([[a], [b]], dtype=F64)), feedback,
         torch.tensor([1.0], dtype=F64), torch.zeros(1, 1, dtype=F64), 8,
         history_y=1, history_u=1, feedback_noise=torch.tensor([q], dtype=F64),
@@ -98,7 +108,7 @@ def test_a_linear_loop_with_measurement_noise_is_exact() -> None:
 
 def test_an_unstable_loop_is_reported_lost_not_nan() -> None:
     feedback = LinearFeedback.static(torch.tensor([[1.0]], dtype=F64), torch.zeros(1, dtype=F64))
-    out = closed_loop(
+    out = _one(
         _linear_step(torch.tensor([[1.5], [1.0]], dtype=F64)), feedback,
         torch.tensor([1.0], dtype=F64), torch.eye(1, dtype=F64), 200,
         history_y=1, history_u=1, feedback_noise=torch.tensor([0.1], dtype=F64),
@@ -129,11 +139,11 @@ def test_a_covariance_moment_matching_cannot_factor_is_reported_lost() -> None:
     indefinite = torch.diag(torch.tensor([-1e3], dtype=F64))
     arguments = dict(history_y=1, history_u=1, feedback_noise=torch.tensor([1e-4], dtype=F64),
                      output_noise=torch.zeros(1, dtype=F64))  # fmt: skip
-    out = closed_loop(model.step(), feedback, torch.zeros(1, dtype=F64), indefinite, 10,
+    out = _one(model.step(), feedback, torch.zeros(1, dtype=F64), indefinite, 10,
                       **arguments)  # type: ignore[arg-type]  # fmt: skip
     assert out.lost_from == 0
     assert torch.isinf(out.x_mean[1:]).all() and out.next_mean.shape == (10, 2)
-    fine = closed_loop(model.step(), feedback, torch.zeros(1, dtype=F64),
+    fine = _one(model.step(), feedback, torch.zeros(1, dtype=F64),
                        1e-4 * torch.eye(1, dtype=F64), 10, **arguments)  # type: ignore[arg-type]  # fmt: skip
     assert fine.lost_from is None and torch.isfinite(fine.x_mean).all()
 
@@ -143,7 +153,7 @@ def test_a_step_whose_own_moments_overflow_is_not_kept() -> None:
     loop is lost from step 0, so no inf reaches a cost, instead of from step 1 with step 0's
     inf moments kept."""
     feedback = LinearFeedback.static(torch.tensor([[0.0]], dtype=F64), torch.zeros(1, dtype=F64))
-    out = closed_loop(
+    out = _one(
         _linear_step(torch.tensor([[1e200], [0.0]], dtype=F64)), feedback,
         torch.tensor([1.0], dtype=F64), torch.eye(1, dtype=F64), 5,
         history_y=1, history_u=1, feedback_noise=torch.tensor([0.1], dtype=F64),
