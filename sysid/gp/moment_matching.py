@@ -64,12 +64,16 @@ class MomentMatch:
 
 
 def _factor(matrix: Tensor) -> Tensor:
-    """Cholesky factor of symmetric positive definite ``(..., D, D)`` matrices; jitter only
-    where rounding has made an input covariance slightly indefinite."""
+    """Cholesky factor of symmetric positive definite ``(D, D)`` or ``(B, ..., D, D)``
+    matrices; jitter only where rounding has made an input covariance slightly indefinite,
+    and only on that input of the batch (each loop of a batched closed loop stays what it is
+    alone)."""
     try:
         factor: Tensor = torch.linalg.cholesky(matrix)
     except RuntimeError:  # torch.linalg.LinAlgError
-        factor = jitter_cholesky(matrix).factor
+        if matrix.ndim == 2:
+            return jitter_cholesky(matrix).factor
+        factor = torch.stack([jitter_cholesky(one).factor for one in matrix])
     return factor
 
 

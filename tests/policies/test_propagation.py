@@ -147,6 +147,62 @@ def test_a_covariance_left_indefinite_costs_one_from_there() -> None:
     assert theta.grad is not None and torch.isfinite(theta.grad).all()
 
 
+def _pairs() -> tuple[torch.Tensor, ...]:
+    """Three pairs of a start and a goal trajectory over 60 steps: a sine on the first
+    output, a fixed goal, and a start so wide that the loop is lost after two steps."""
+    t = torch.arange(60, dtype=F64) * 0.04
+    sine = torch.stack([0.3 * torch.sin(2 * t), torch.zeros(60, dtype=F64)], 1)
+    goal = torch.stack([sine, torch.full((60, 2), 0.1, dtype=F64), sine])
+    y_window = torch.tensor([[[0.1, -0.05]] * 2, [[0.0, 0.02]] * 2, [[0.1, -0.05]] * 2],
+                            dtype=F64)  # fmt: skip
+    u_window = torch.tensor([[[0.3]], [[0.0]], [[0.3]]], dtype=F64)
+    var = torch.tensor([[1e-3, 1e-3], [1e-4, 2e-4], [0.1, 0.1]], dtype=F64)
+    return y_window, u_window, goal, var
+
+
+def test_pairs_propagate_together_as_each_alone() -> None:
+    """Eqs. 51-54: K pairs of a start and a time-varying goal in one batched propagation.
+    Each pair's moments and cost equal the pair's alone, and the gradient of the summed
+    cost the sum of their gradients, also beside a pair that is lost. Equal to rounding:
+    batched and single products can take different BLAS kernels, and the window covariance
+    (every lag one draw, singular) amplifies their last bits to about 1e-8 relative
+    (measured: 9e-11 absolute); a pair that leaked into another would be off by far more."""
+    _, posterior = _fitted_posterior(0)
+    setup = _setup(torch.full((2,), 1e-4, dtype=F64), posterior)
+    gains = torch.tensor([1.5, 0.5, 0.15, -4.0, -0.4], dtype=F64)
+    pairs = _pairs()
+    theta = gains.clone().requires_grad_(True)
+    together = predict(setup, theta, *pairs, max_var=1.0)
+    together.cost.sum().backward()
+    assert together.cost.shape == (3, 60) and together.y_mean.shape == (3, 61, 2)
+    assert torch.isinf(together.y_mean[2, 3:]).all() and (together.cost[2, 2:] == 1.0).all()
+    assert torch.isfinite(together.y_mean[:2]).all()
+    gradient = torch.zeros(5, dtype=F64)
+    for k in range(3):
+        alone_theta = gains.clone().requires_grad_(True)
+        alone = predict(setup, alone_theta, *(p[k] for p in pairs), max_var=1.0)
+        alone.cost.sum().backward()
+        gradient += alone_theta.grad  # type: ignore[operator]
+        for field in ("y_mean", "y_var", "u_mean", "u_var", "cost"):
+            np.testing.assert_allclose(
+                getattr(together, field)[k].detach(), getattr(alone, field).detach(),
+                rtol=1e-6, atol=1e-12,
+            )  # fmt: skip
+    assert theta.grad is not None and torch.isfinite(theta.grad).all()
+    np.testing.assert_allclose(theta.grad, gradient, rtol=1e-6, atol=1e-12)
+
+
+def test_k_identical_pairs_cost_k_times_one() -> None:
+    """To rounding, as above (measured: 1e-9 relative)."""
+    _, posterior = _fitted_posterior(1)
+    setup = _setup(torch.full((2,), 1e-4, dtype=F64), posterior)
+    theta = torch.tensor([0.5, 0.2, 0.05, -1.0, -0.02], dtype=F64)
+    one = tuple(p[0] for p in _pairs())
+    single = predict(setup, theta, *one).cost.sum()
+    four = predict(setup, theta, *(p.expand(4, *p.shape) for p in one)).cost.sum()
+    assert float(four) == pytest.approx(4 * float(single), rel=1e-7)
+
+
 # --- against Monte Carlo rollouts of a learned cartpole-lag model under a fixed controller ---
 
 GAINS = torch.tensor([-1.5, 0.0, -0.4, -21.0, -2.5], dtype=F64)  # near the benchmark's
@@ -274,3 +330,25 @@ def test_the_closed_loop_follows_monte_carlo_over_ten_steps(  # type: ignore[no-
     assert torch.all(error < mean_tolerance * sd + 4 * y.std(0) / 50_000**0.5)
     ratio = y[:, 1:].std(0) / sd[1:]
     assert torch.all((ratio - 1).abs() < sd_tolerance)
+
+
+def test_a_time_varying_goal_follows_monte_carlo(cartpole_model) -> None:  # type: ignore[no-untyped-def]
+    """The goal enters the augmented state per step (eqs. 33-40): a cart goal that moves
+    as a 0.2 m sine at 1 Hz over 10 steps, and a start offset from it; the moments agree with
+    Monte Carlo rollouts of the learned model under the same PID within the tolerances of the
+    fixed-goal test (the command's means within 0.05 sd, its sd within 15 %), and the
+    predicted commands differ from the fixed goal's by over 20 times that tolerance (so the
+    goal's path through the loop is what is checked)."""
+    setup, start, model = cartpole_model
+    t = torch.arange(10, dtype=F64) * setup.dt
+    goal = torch.stack([0.2 * torch.sin(2 * torch.pi * t), torch.zeros(10, dtype=F64)], 1)
+    out = predict(setup, GAINS, start[0], start[1], goal, start[2])
+    y, u = _monte_carlo(setup, model, GAINS, start, goal, 50_000, seed=3)
+    for sample, mean, var in ((y, out.y_mean, out.y_var), (u, out.u_mean, out.u_var)):
+        sd = var.sqrt()
+        error = (sample.mean(0) - mean).abs()
+        assert torch.all(error < 0.05 * sd + 4 * sample.std(0) / 50_000**0.5)
+        ratio = sample[:, 1:].std(0) / sd[1:]
+        assert torch.all((ratio - 1).abs() < 0.15)
+    fixed = predict(setup, GAINS, start[0], start[1], torch.zeros_like(goal), start[2])
+    assert float((fixed.u_mean - out.u_mean).abs().max()) > float(out.u_var.sqrt().max())

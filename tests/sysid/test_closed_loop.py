@@ -146,6 +146,13 @@ def test_a_covariance_moment_matching_cannot_factor_is_reported_lost() -> None:
     fine = _one(model.step(), feedback, torch.zeros(1, dtype=F64),
                        1e-4 * torch.eye(1, dtype=F64), 10, **arguments)  # type: ignore[arg-type]  # fmt: skip
     assert fine.lost_from is None and torch.isfinite(fine.x_mean).all()
+    # in one batch, the lost loop leaves it and the other goes on as alone
+    both = closed_loop(model.step(), feedback, torch.zeros(2, 1, dtype=F64),
+                       torch.stack([indefinite, 1e-4 * torch.eye(1, dtype=F64)]), 10,
+                       **arguments)  # type: ignore[arg-type]  # fmt: skip
+    assert both.lost_from == (0, None) and torch.isinf(both.x_mean[0, 1:]).all()
+    np.testing.assert_allclose(both.x_mean[1], fine.x_mean, rtol=1e-12)
+    np.testing.assert_allclose(both.next_cov[1], fine.next_cov, rtol=1e-12)
 
 
 def test_a_step_whose_own_moments_overflow_is_not_kept() -> None:

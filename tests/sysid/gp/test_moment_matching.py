@@ -137,6 +137,13 @@ def test_an_input_covariance_made_indefinite_by_rounding_still_factorizes() -> N
         torch.linalg.cholesky(cov + torch.diag_embed(lam_ab))
     mm = moment_match(post, torch.zeros(1, 3, dtype=torch.float64), cov[None])
     assert torch.isfinite(mm.cov).all() and torch.isfinite(mm.mean).all()
+    # beside a healthy input, only the indefinite one takes jitter: the healthy one's
+    # moments are what it gets alone (each loop of a batched closed loop stays itself)
+    healthy = torch.diag(torch.tensor([0.3, 0.1, 0.2], dtype=torch.float64))
+    both = moment_match(post, torch.zeros(2, 3, dtype=torch.float64), torch.stack([cov, healthy]))
+    alone = moment_match(post, torch.zeros(2, 3, dtype=torch.float64), healthy.expand(2, 3, 3))
+    torch.testing.assert_close(both.cov[1], alone.cov[0], rtol=1e-13, atol=0.0)
+    torch.testing.assert_close(both.input_gain[1], alone.input_gain[0], rtol=1e-13, atol=0.0)
 
 
 @pytest.mark.parametrize("outputs", [1, 2])
