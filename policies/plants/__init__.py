@@ -7,12 +7,16 @@ from policies.plants.cartpole_lag import CartpoleLag
 from policies.plants.cartpole_latent import CartpoleLatent
 from policies.plants.double_integrator import DoubleIntegrator
 from policies.plants.gym_pendulum import GymInvertedPendulum
+from policies.plants.racecar import RaceCar
 
-PLANTS: dict[str, type[CartpoleLag] | type[GymInvertedPendulum] | type[DoubleIntegrator]] = {
+PLANTS: dict[
+    str, type[CartpoleLag] | type[GymInvertedPendulum] | type[DoubleIntegrator] | type[RaceCar]
+] = {
     "cartpole-lag": CartpoleLag,
     "cartpole-latent": CartpoleLatent,
     "inverted-pendulum": GymInvertedPendulum,
     "double-integrator": DoubleIntegrator,
+    "racecar": RaceCar,
 }
 
 
