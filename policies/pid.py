@@ -91,6 +91,13 @@ def cartpole_structure() -> PIDStructure:
     return PIDStructure(1, 2, entries)
 
 
+def error_selection(error_index: tuple[int, ...], output_dim: int, dtype: torch.dtype) -> Tensor:
+    """``P`` ``(De, Dy)`` picking the controlled outputs: ``e = g - P y``."""
+    pick = torch.zeros(len(error_index), output_dim, dtype=dtype)
+    pick[torch.arange(len(error_index)), torch.as_tensor(error_index)] = 1.0
+    return pick
+
+
 def pid_feedback(
     structure: PIDStructure,
     theta: Tensor,
@@ -99,6 +106,7 @@ def pid_feedback(
     dt: float,
     goal: Tensor,
     limit: Tensor | None,
+    error_map: Tensor | None = None,
 ) -> LinearFeedback:
     """The PID law of eq. 32 as a linear feedback with memory ``c = (e_{t-1}, I_{t-1})``
     (eqs. 33-40): with ``e_t = g_t - P y_t``, ``I_t = I_{t-1} + dT e_t`` and
@@ -117,12 +125,15 @@ def pid_feedback(
         goal: desired controlled outputs per step, ``(H, De)``, or per loop of a batch
             ``(K, H, De)``.
         limit: command limits ``(Du,)``, or ``None``.
+        error_map: ``P`` per step, ``(H, De, Dy)`` or ``(K, H, De, Dy)``: errors in a frame
+            that moves with the goal (a race car's lateral error is the normal of the
+            target's heading times the position error), ``goal`` in that frame; default the
+            selection of ``error_index``.
     """
     de, dtype = len(error_index), goal.dtype
     k = structure.gain_matrix(theta)
     kp, ki, kd = k[:, :de], k[:, de : 2 * de], k[:, 2 * de :]
-    pick = torch.zeros(de, output_dim, dtype=dtype)
-    pick[torch.arange(de), torch.as_tensor(error_index)] = 1.0
+    pick = error_selection(error_index, output_dim, dtype) if error_map is None else error_map
     now = kp + dt * ki + kd / dt  # acts on e_t
     zeros, eye = torch.zeros(de, de, dtype=dtype), torch.eye(de, dtype=dtype)
     return LinearFeedback(
@@ -130,7 +141,7 @@ def pid_feedback(
         output_gain=-now @ pick,
         offset=goal @ now.T,
         memory_transition=torch.cat([torch.cat([zeros, zeros], 1), torch.cat([zeros, eye], 1)]),
-        memory_input=torch.cat([-pick, -dt * pick]),
+        memory_input=torch.cat([-pick, -dt * pick], -2),
         memory_offset=torch.cat([goal, dt * goal], -1),
         limit=limit,
     )
@@ -146,6 +157,8 @@ class PIDController:
         dt: controller period, s.
         error_index: which measured outputs are controlled (``De``).
         goal: desired outputs ``(t) -> (De,)``; ``None``: zero.
+        error_map: ``(t) -> P_t`` ``(De, Dy)``, errors ``goal(t) - P_t y`` in a frame that
+            moves with the goal (:func:`pid_feedback`); ``None``: ``error_index``'s outputs.
     """
 
     structure: PIDStructure
@@ -153,6 +166,7 @@ class PIDController:
     dt: float
     error_index: tuple[int, ...]
     goal: object = None
+    error_map: object = None
 
     def __post_init__(self) -> None:
         self.gains = self.structure.gain_matrix(torch.as_tensor(self.theta)).numpy()
@@ -165,7 +179,10 @@ class PIDController:
         return np.zeros(len(self.error_index))
 
     def __call__(self, t: float, y: NDArray[np.float64]) -> NDArray[np.float64]:
-        error = self.desired(t) - y[list(self.error_index)]
+        if callable(self.error_map):
+            error = self.desired(t) - np.asarray(self.error_map(t), dtype=np.float64) @ y
+        else:
+            error = self.desired(t) - y[list(self.error_index)]
         if self.previous is None:
             self.previous = error  # eq. 45
         self.integral = self.integral + self.dt * error

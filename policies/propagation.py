@@ -31,8 +31,8 @@ import torch
 from torch import Tensor
 
 from policies.cost import expected_saturating_cost
-from policies.pid import PIDStructure, pid_feedback
-from sysid.closed_loop import closed_loop
+from policies.pid import PIDStructure, error_selection, pid_feedback
+from sysid.closed_loop import apply_map, closed_loop
 from sysid.simulate import Step
 
 
@@ -90,6 +90,7 @@ def predict(
     goal: Tensor,
     window_var: Tensor | None = None,
     max_var: float = 1e4,
+    error_map: Tensor | None = None,
 ) -> ClosedLoopPrediction:
     """Closed-loop moments over ``H = goal.shape[-2]`` steps from ``K`` pairs of a start
     distribution and a goal trajectory at once (thesis eqs. 51-54: the policy search sums
@@ -106,6 +107,9 @@ def predict(
             of the window (default: the sensor noise).
         max_var: a state variance beyond which a pair's prediction counts as lost: its later
             steps cost 1 and their moments are reported as ``inf``.
+        error_map: errors ``e_t = goal_t - P_t y_t`` in a frame that moves with the goal,
+            ``P_t`` ``(K, H, De, Dy)`` (:func:`policies.pid.pid_feedback`); default the
+            selection of ``setup.error_index``. The cost is on these errors.
 
     Returns:
         Predicted outputs, commands and the expected cost per step.
@@ -114,6 +118,7 @@ def predict(
     if single:
         y_window, u_window, goal = y_window[None], u_window[None], goal[None]
         window_var = None if window_var is None else window_var[None]
+        error_map = None if error_map is None else error_map[None]
     dy, du, de = setup.output_dim, setup.input_dim, len(setup.error_index)
     ly, lu = setup.history_y, setup.history_u
     pairs, horizon = int(goal.shape[0]), int(goal.shape[1])
@@ -124,32 +129,43 @@ def predict(
             f"windows {tuple(y_window.shape)}, {tuple(u_window.shape)} do not fit "
             f"K={pairs}, L_y={ly}, L_u={lu}, Dy={dy}, Du={du}"
         )
+    if error_map is not None and error_map.shape != (pairs, horizon, de, dy):
+        raise ValueError(
+            f"error map {tuple(error_map.shape)} does not fit K={pairs}, H={horizon}, "
+            f"De={de}, Dy={dy}"
+        )
     ny, nu = ly * dy, (lu - 1) * du
     f64 = torch.float64
     var = setup.noise.expand(pairs, dy) if window_var is None else window_var
-    index = list(setup.error_index)
+    pick = error_selection(setup.error_index, dy, f64) if error_map is None else error_map
+    first = pick if error_map is None else pick[:, 0]  # (De, Dy) or per pair
     # s_0 is linear in one draw of the start y_0 ~ N(y_window[0], diag(var)): the plant starts
     # at rest, so every lag of the window is that draw (fully correlated), the past commands
     # are zero, and eq. 45's memory e_{-1} = g_0 - P y_0 (no derivative kick), I_{-1} = 0
-    start = torch.zeros(ny + nu + 2 * de, dy, dtype=f64)
-    start[:ny] = torch.eye(dy, dtype=f64).repeat(ly, 1)
-    start[ny + nu : ny + nu + de] = -torch.eye(dy, dtype=f64)[index]
-    e0 = goal[:, 0] - y_window[:, 0, index]
+    start = torch.zeros(*first.shape[:-2], ny + nu + 2 * de, dy, dtype=f64)
+    start[..., :ny, :] = torch.eye(dy, dtype=f64).repeat(ly, 1)
+    start[..., ny + nu : ny + nu + de, :] = -first
+    e0 = goal[:, 0] - apply_map(first, y_window[:, 0])
     mean = torch.cat([y_window.reshape(pairs, -1), u_window.reshape(pairs, -1), e0,
                       torch.zeros(pairs, de, dtype=f64)], -1)  # fmt: skip
     feedback = pid_feedback(setup.structure, theta, setup.error_index, dy, setup.dt, goal,
-                            setup.limit)  # fmt: skip
+                            setup.limit, error_map)  # fmt: skip
     loop = closed_loop(
-        setup.step, feedback, mean, (start * var[:, None, :]) @ start.T, horizon,
+        setup.step, feedback, mean, (start * var[:, None, :]) @ start.mT, horizon,
         history_y=ly, history_u=lu, feedback_noise=setup.noise,
         output_noise=torch.zeros_like(setup.noise), max_var=max_var,
     )  # fmt: skip
-    # the cost of (e_{t+1}, u_t) (eq. 55): e_{t+1} = g_{t+1} - P x_{t+1}
-    cost_map = torch.block_diag(-torch.eye(dy, dtype=f64)[index], torch.eye(du, dtype=f64))  # type: ignore[no-untyped-call]
+    # the cost of (e_{t+1}, u_t) (eq. 55): e_{t+1} = g_{t+1} - P_{t+1} x_{t+1}
+    if error_map is None:
+        cost_map = torch.block_diag(-pick, torch.eye(du, dtype=f64))  # type: ignore[no-untyped-call]
+    else:
+        cost_map = torch.zeros(pairs, horizon, de + du, dy + du, dtype=f64)
+        cost_map[..., :de, :dy] = -torch.cat([pick[:, 1:], pick[:, -1:]], 1)
+        cost_map[..., de:, dy:] = torch.eye(du, dtype=f64)
     next_goal = torch.cat([goal[:, 1:], goal[:, -1:]], 1)
-    c_mean = loop.next_mean @ cost_map.T
+    c_mean = apply_map(cost_map, loop.next_mean)
     c_mean = c_mean + torch.cat([next_goal, torch.zeros(pairs, horizon, du, dtype=f64)], -1)
-    c_cov = cost_map @ loop.next_cov @ cost_map.T
+    c_cov = cost_map @ loop.next_cov @ cost_map.mT
     weight = torch.block_diag(setup.error_weight, setup.command_weight)  # type: ignore[no-untyped-call]
     steps = torch.tensor([horizon if k is None else k for k in loop.lost_from])
     kept = torch.arange(horizon)[None] < steps[:, None]  # (K, H)

@@ -74,9 +74,10 @@ def clip_moments(mean: Tensor, cov: Tensor, limit: Tensor) -> tuple[Tensor, Tens
     return out_mean, out_cov, factor
 
 
-def _at(value: Tensor, t: int) -> Tensor:
-    """Step ``t``'s row of ``(D,)`` (every step), ``(H, D)`` or per loop ``(K, H, D)``."""
-    return value[..., t, :] if value.ndim >= 2 else value
+def _at(value: Tensor, t: int, rank: int = 1) -> Tensor:
+    """Step ``t``'s entry of a vector (``rank`` 1) or matrix (2) that holds for every step,
+    or is given per step (one more leading dimension, ``H``) or per loop and step (``K, H``)."""
+    return value.select(-rank - 1, t) if value.ndim > rank else value
 
 
 @dataclass(frozen=True)
@@ -88,14 +89,15 @@ class LinearFeedback:
     memory_gain: Tensor
     """``F_c``, ``(Du, M)``."""
     output_gain: Tensor
-    """``F_y``, ``(Du, Dy)``."""
+    """``F_y``, ``(Du, Dy)``, or per step ``(H, Du, Dy)`` or ``(K, H, Du, Dy)`` (errors in a
+    frame that moves with a time-varying goal)."""
     offset: Tensor
     """``f_t``: ``(Du,)`` for every step, ``(H, Du)`` one row per step, or ``(K, H, Du)``
     per loop of a batch (each loop its own goal)."""
     memory_transition: Tensor
     """``A_c``, ``(M, M)``."""
     memory_input: Tensor
-    """``A_y``, ``(M, Dy)``."""
+    """``A_y``, ``(M, Dy)``, ``(H, M, Dy)`` or ``(K, H, M, Dy)``."""
     memory_offset: Tensor
     """``a_t``: ``(M,)``, ``(H, M)`` or ``(K, H, M)``."""
     limit: Tensor | None = None
@@ -119,6 +121,15 @@ class LinearFeedback:
     def offsets(self, t: int) -> tuple[Tensor, Tensor]:
         """``(f_t, a_t)``: ``(Du,)`` and ``(M,)``, or per loop ``(K, Du)`` and ``(K, M)``."""
         return _at(self.offset, t), _at(self.memory_offset, t)
+
+    def output_gains(self, t: int) -> tuple[Tensor, Tensor]:
+        """``(F_y, A_y)`` at step ``t``: ``(Du, Dy)`` and ``(M, Dy)``, or per loop."""
+        return _at(self.output_gain, t, 2), _at(self.memory_input, t, 2)
+
+    @property
+    def varies(self) -> bool:
+        """Whether the gains on the measurement change with the step."""
+        return self.output_gain.ndim > 2 or self.memory_input.ndim > 2
 
 
 @dataclass(frozen=True)
@@ -156,6 +167,13 @@ def _joined(
     return torch.cat([mean, new_mean], -1), torch.cat(
         [torch.cat([cov, cross], -1), torch.cat([cross.mT, new_cov], -1)], -2
     )
+
+
+def apply_map(matrix: Tensor, vectors: Tensor) -> Tensor:
+    """``matrix`` ``(a, b)``, or one per vector ``(..., a, b)``, times ``vectors`` ``(..., b)``."""
+    if matrix.ndim == 2:
+        return vectors @ matrix.T
+    return (matrix @ vectors[..., None])[..., 0]
 
 
 def _symmetric(cov: Tensor) -> Tensor:
@@ -202,7 +220,7 @@ def closed_loop(
         The marginals and, per step, the joint moments of ``(x_{t+1}, u_t)``.
     """
     dy = int(feedback_noise.shape[0])
-    du = int(feedback.output_gain.shape[0])
+    du = int(feedback.output_gain.shape[-2])
     mem = feedback.memory_dim
     if history_u < 1:
         raise ValueError("the commands must enter the model: L_u >= 1")
@@ -221,8 +239,6 @@ def closed_loop(
     nj = n + dy
     y_map = _selection(list(range(dy)), nj, dtype) + _selection(list(range(n, nj)), nj, dtype)
     memory = _selection(list(range(ny + nu, n)), nj, dtype)
-    pre_map = feedback.memory_gain @ memory + feedback.output_gain @ y_map  # (Du, nj)
-    memory_map = feedback.memory_transition @ memory + feedback.memory_input @ y_map
     # after the command, (J, u_t); the regressor and the next state pick from (J, u_t, x_{t+1})
     size = nj + du + dy
     regressor = _selection(
@@ -231,7 +247,17 @@ def closed_loop(
     # next: x_{t+1}, x_t..x_{t-L_y+2}, then the L_u - 1 newest of u_t, u_{t-1}, ...
     commands = (list(range(nj, nj + du)) + list(range(ny, ny + nu)))[:nu]
     shift = _selection(list(range(nj + du, size)) + list(range(ny - dy)) + commands, size, dtype)
-    to_next = torch.cat([shift, torch.nn.functional.pad(memory_map, (0, du + dy))])
+
+    def maps(t: int) -> tuple[Tensor, Tensor]:
+        """The command's map ``(Du, nj)`` out of ``J`` and the next state's ``(n, size)``
+        out of ``(J, u_t, x_{t+1})`` at step ``t`` (per loop when the gains vary)."""
+        output_gain, memory_input = feedback.output_gains(t)
+        pre = feedback.memory_gain @ memory + output_gain @ y_map
+        memory_map = feedback.memory_transition @ memory + memory_input @ y_map
+        memory_map = torch.nn.functional.pad(memory_map, (0, du + dy))
+        return pre, torch.cat([shift.expand(*memory_map.shape[:-2], -1, -1), memory_map], -2)
+
+    fixed_maps = None if feedback.varies else maps(0)
     report = _selection(list(range(nj + du, size)) + list(range(nj, nj + du)), size, dtype)
     noise_cov = torch.diag(output_noise)
     feedback_cov = torch.diag(feedback_noise)
@@ -240,6 +266,9 @@ def closed_loop(
         """Step ``t`` of the loops ``rows`` from their state ``(A, n)``, ``(A, n, n)``."""
         a = int(rows.shape[0])
         f_t, a_t = (v.expand(loops, -1)[rows] for v in feedback.offsets(t))
+        pre_map, to_next = fixed_maps or maps(t)
+        if pre_map.ndim == 3:  # per loop
+            pre_map, to_next = pre_map[rows], to_next[rows]
         j_mean = torch.cat([mean, mean.new_zeros(a, dy)], -1)
         j_cov = torch.cat(
             [torch.cat([cov, cov.new_zeros(a, n, dy)], -1),
@@ -250,13 +279,13 @@ def closed_loop(
             u_mean = _at(given_commands, t).expand(loops, -1)[rows]
             u_cov, su = j_cov.new_zeros(a, du, du), j_cov.new_zeros(a, nj, du)
         else:
-            pre_mean = j_mean @ pre_map.T + f_t
-            pre_cov = pre_map @ j_cov @ pre_map.T
+            pre_mean = apply_map(pre_map, j_mean) + f_t
+            pre_cov = pre_map @ j_cov @ pre_map.mT
             jac = torch.eye(du, dtype=dtype).expand(a, du, du)
             u_mean, u_cov = pre_mean, pre_cov
             if feedback.limit is not None:
                 u_mean, u_cov, jac = clip_moments(pre_mean, pre_cov, feedback.limit)
-            su = j_cov @ pre_map.T @ jac  # Cov(J, u_t)
+            su = j_cov @ pre_map.mT @ jac  # Cov(J, u_t)
         a_mean, a_cov = _joined(j_mean, j_cov, u_mean, u_cov, su)
         r_mean, r_cov = a_mean @ regressor.T, regressor @ a_cov @ regressor.T
         x_mean, x_cov, gain = step(r_mean, _symmetric(r_cov))
@@ -267,7 +296,7 @@ def closed_loop(
         return (
             x_mean, x_cov.diagonal(dim1=-2, dim2=-1), u_mean, u_cov.diagonal(dim1=-2, dim2=-1),
             f_mean @ report.T, report @ f_cov @ report.T,
-            f_mean @ to_next.T + offset, _symmetric(to_next @ f_cov @ to_next.T),
+            apply_map(to_next, f_mean) + offset, _symmetric(to_next @ f_cov @ to_next.mT),
         )  # fmt: skip
 
     def fails_alone(k: int, mean: Tensor, cov: Tensor, t: int) -> bool:

@@ -50,6 +50,37 @@ def test_the_linear_feedback_reproduces_the_direct_pid_step_by_step() -> None:
     np.testing.assert_allclose(applied, expected, rtol=1e-12, atol=1e-12)
 
 
+def test_errors_in_a_moving_frame_follow_the_direct_pid_step_by_step() -> None:
+    """A per-step error map P_t (errors in the frame of a turning goal, as a race car's
+    lateral and heading errors): the linear feedback and the plant's controller both give
+    the direct PID law on e_t = g_t - P_t y_t."""
+    rng = np.random.default_rng(1)
+    structure = cartpole_structure()
+    theta = rng.standard_normal(5)
+    y = rng.standard_normal((50, 3))
+    goal = rng.standard_normal((50, 2))
+    angle = np.linspace(0.0, 3.0, 50)
+    maps = np.stack([[[-np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]] for a in angle])
+    errors = goal - np.einsum("tij,tj->ti", maps, y)
+    expected = direct_pid(theta, errors)
+
+    fb = pid_feedback(structure, torch.as_tensor(theta), (0, 1), 3, DT, torch.as_tensor(goal),
+                      None, error_map=torch.as_tensor(maps))  # fmt: skip
+    memory = torch.cat([torch.as_tensor(errors[0]), torch.zeros(2)])  # eq. 45
+    for t in range(50):
+        y_t = torch.as_tensor(y[t])
+        f_t, a_t = fb.offsets(t)
+        output_gain, memory_input = fb.output_gains(t)
+        u = fb.memory_gain @ memory + output_gain @ y_t + f_t
+        assert float(u[0]) == pytest.approx(expected[t], rel=1e-11, abs=1e-11)
+        memory = fb.memory_transition @ memory + memory_input @ y_t + a_t
+
+    controller = PIDController(structure, theta, DT, (0, 1), goal=lambda t: goal[round(t / DT)],
+                               error_map=lambda t: maps[round(t / DT)])  # fmt: skip
+    applied = [controller(t * DT, y[t])[0] for t in range(50)]
+    np.testing.assert_allclose(applied, expected, rtol=1e-12, atol=1e-12)
+
+
 def test_structures_refuse_wrong_shapes() -> None:
     with pytest.raises(ValueError, match="do not fit the structure"):
         cartpole_structure().gain_matrix(torch.zeros(4, dtype=torch.float64))

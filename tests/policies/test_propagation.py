@@ -232,10 +232,11 @@ def cartpole_model() -> tuple[ClosedLoopSetup, tuple[torch.Tensor, ...], GPNARX]
 
 def _monte_carlo(
     setup: ClosedLoopSetup, model: GPNARX, theta: torch.Tensor, start: tuple[torch.Tensor, ...],
-    goal: torch.Tensor, samples: int, seed: int,
+    goal: torch.Tensor, samples: int, seed: int, error_map: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
     """The loop the plant runs, on the learned model: one start draw ``y_0`` seen by every
-    lag, the PID of eq. 32 with ``e_{-1} = e_0``, the plant's clip, and each step's
+    lag, the PID of eq. 32 with ``e_{-1} = e_0`` (errors ``g_t - P_t y_t`` with an
+    ``error_map`` ``(H, De, Dy)``), the plant's clip, and each step's
     ``y_t + W r + b + f(r)`` with ``f(r)`` drawn from the GP's predictive, plus sensor noise.
 
     Returns:
@@ -251,10 +252,14 @@ def _monte_carlo(
     gains = setup.structure.gain_matrix(theta)
     linear, bias = model.output_map()
     assert linear is not None and bias is not None
-    previous, integral = goal[0] - y0[:, index], torch.zeros(samples, len(index), dtype=F64)
+
+    def measured(y: torch.Tensor, t: int) -> torch.Tensor:
+        return y[:, index] if error_map is None else y @ error_map[t].T
+
+    previous, integral = goal[0] - measured(y0, 0), torch.zeros(samples, len(index), dtype=F64)
     commands = []
     for t in range(goal.shape[0]):
-        error = goal[t] - ys[-1][:, index]
+        error = goal[t] - measured(ys[-1], t)
         integral = integral + setup.dt * error
         pid = torch.cat([error, integral, (error - previous) / setup.dt], 1)
         previous = error
@@ -352,3 +357,50 @@ def test_a_time_varying_goal_follows_monte_carlo(cartpole_model) -> None:  # typ
         assert torch.all((ratio - 1).abs() < 0.15)
     fixed = predict(setup, GAINS, start[0], start[1], torch.zeros_like(goal), start[2])
     assert float((fixed.u_mean - out.u_mean).abs().max()) > float(out.u_var.sqrt().max())
+
+
+def _turning_frame(steps: int, turn: float) -> torch.Tensor:
+    """Errors in a frame that turns by ``turn`` rad over the steps, ``(H, 2, 2)``."""
+    angle = torch.linspace(0.0, turn, steps, dtype=F64)
+    c, s = torch.cos(angle), torch.sin(angle)
+    return torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], -2)
+
+
+def test_an_error_map_of_the_selection_is_the_default() -> None:
+    _, posterior = _fitted_posterior(0)
+    setup = _setup(torch.full((2,), 1e-4, dtype=F64), posterior)
+    theta = torch.tensor([1.5, 0.5, 0.15, -4.0, -0.4], dtype=F64)
+    pairs = _pairs()
+    default = predict(setup, theta, *pairs, max_var=1.0)
+    selection = torch.eye(2, dtype=F64).expand(3, 60, 2, 2)
+    mapped = predict(setup, theta, *pairs, max_var=1.0, error_map=selection)
+    for field in ("y_mean", "y_var", "u_mean", "u_var", "cost"):  # to rounding (1.5e-7)
+        torch.testing.assert_close(getattr(mapped, field), getattr(default, field), rtol=1e-6,
+                                   atol=1e-12)  # fmt: skip
+    with pytest.raises(ValueError, match="error map"):
+        predict(setup, theta, *pairs, error_map=selection[:, :10])
+
+
+def test_errors_in_a_turning_frame_follow_monte_carlo(cartpole_model) -> None:  # type: ignore[no-untyped-def]
+    """The errors of a frame that turns with the goal (``e_t = g_t - P_t y_t``, the race
+    car's lateral and heading errors) enter the loop per step: under a frame turning by 1
+    rad over 10 steps the moments agree with Monte Carlo within the fixed-frame tolerances,
+    and the fixed frame's prediction does not."""
+    setup, start, model = cartpole_model
+    goal = torch.zeros(10, 2, dtype=F64)
+    goal[:, 0] = 0.1
+    frame = _turning_frame(10, 1.0)
+    y, u = _monte_carlo(setup, model, GAINS, start, goal, 50_000, seed=4, error_map=frame)
+
+    def agrees(out) -> bool:  # type: ignore[no-untyped-def]
+        for sample, mean, var in ((y, out.y_mean, out.y_var), (u, out.u_mean, out.u_var)):
+            sd = var.sqrt()
+            error = (sample.mean(0) - mean).abs()
+            ratio = sample[:, 1:].std(0) / sd[1:]
+            if not (torch.all(error < 0.05 * sd + 4 * sample.std(0) / 50_000**0.5)
+                    and torch.all((ratio - 1).abs() < 0.15)):  # fmt: skip
+                return False
+        return True
+
+    assert agrees(predict(setup, GAINS, start[0], start[1], goal, start[2], error_map=frame))
+    assert not agrees(predict(setup, GAINS, start[0], start[1], goal, start[2]))
