@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from policies.pid import PIDController
-from policies.plants.base import run_episode
-from policies.plants.race_track import RaceTrack
+from policies.plants.base import Rollout, run_episode
+from policies.plants.race_track import RaceTrack, TargetTrajectory
 from policies.plants.racecar import RaceCar
 from policies.track_following import (
     frame_windows,
@@ -49,13 +49,12 @@ def test_errors_are_lateral_heading_and_speed_in_the_targets_frame(track: RaceTr
     assert local.x[0] == pytest.approx(0.0, abs=1e-12) and local.heading[0] == 0.0
 
 
-def test_a_hand_tuned_pid_on_these_errors_follows_the_track(track: RaceTrack) -> None:
-    """The signs fit the plant: positive steering turns left toward a target on the left,
-    positive throttle speeds up. A PD on lateral and heading errors with a P on speed
-    follows 6 s of the track's target (the straight and the tight hairpin) without leaving
-    the track (measured: 0.50 m at most, the time-bound target running ahead in the hairpin)."""
-    car = RaceCar(2, start_offset_std=0.0)
-    target = track.target(0.0, 6.0, car.dt)
+def _hand_tuned_drive(
+    car: RaceCar, track: RaceTrack, seconds: float
+) -> tuple[TargetTrajectory, Rollout]:
+    """``seconds`` of the track's target from its start under a PD on the lateral and
+    heading errors and a P on the speed error."""
+    target = track.target(0.0, seconds, car.dt)
     goal, error_map = target_errors(target)
     structure = racecar_structure()
     theta = np.zeros(structure.num_parameters)
@@ -63,7 +62,16 @@ def test_a_hand_tuned_pid_on_these_errors_follows_the_track(track: RaceTrack) ->
     controller = PIDController(structure, theta, car.dt, (0, 2, 3),
                                goal=lambda t: goal[round(t / car.dt)],
                                error_map=lambda t: error_map[round(t / car.dt)])  # fmt: skip
-    rollout = run_episode(car, controller, seconds=6.0)
+    return target, run_episode(car, controller, seconds=seconds)
+
+
+def test_a_hand_tuned_pid_on_these_errors_follows_the_track(track: RaceTrack) -> None:
+    """The signs fit the plant: positive steering turns left toward a target on the left,
+    positive throttle speeds up. A PD on lateral and heading errors with a P on speed
+    follows 6 s of the track's target (the straight and the tight hairpin) without leaving
+    the track (measured: 0.50 m at most, the time-bound target running ahead in the hairpin)."""
+    car = RaceCar(2, start_offset_std=0.0)
+    target, rollout = _hand_tuned_drive(car, track, 6.0)
     _, lateral = track.project(rollout.y[:, 0], rollout.y[:, 1])
     assert not rollout.terminated and np.abs(lateral).max() < track.half_width
     assert np.abs(rollout.y[:, 3] - target.speed).max() < 1.0
@@ -87,15 +95,7 @@ def test_training_pairs_start_at_the_origin_of_their_frames(track: RaceTrack) ->
 
 def test_rollouts_become_windows_in_their_own_frames(track: RaceTrack) -> None:
     car = RaceCar(3)
-    target = track.target(0.0, 10.0, car.dt)
-    goal, error_map = target_errors(target)
-    structure = racecar_structure()
-    theta = np.zeros(structure.num_parameters)
-    theta[[structure.names.index(n) for n in ("Kp_lat", "Kp_head", "Kp_speed")]] = 1.5, 2.0, 1.0
-    controller = PIDController(structure, theta, car.dt, (0, 2, 3),
-                               goal=lambda t: goal[round(t / car.dt)],
-                               error_map=lambda t: error_map[round(t / car.dt)])  # fmt: skip
-    rollout = run_episode(car, controller, seconds=10.0)
+    _, rollout = _hand_tuned_drive(car, track, 10.0)
     windows = frame_windows([rollout], seconds=3.0)
     assert len(windows) == (500 - 150) // 75 + 1
     for k, window in enumerate(windows):
