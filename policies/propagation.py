@@ -170,11 +170,11 @@ def predict(
     steps = torch.tensor([horizon if k is None else k for k in loop.lost_from])
     kept = torch.arange(horizon)[None] < steps[:, None]  # (K, H)
 
-    def expected_cost(kept: Tensor) -> Tensor:
+    def expected_cost(mask: Tensor) -> Tensor:
         # lost steps' moments are inf: replaced before the expectation, so that neither the
         # cost nor its gradient sees them
-        safe_mean = torch.where(kept[..., None], c_mean, 0.0)
-        safe_cov = torch.where(kept[..., None, None], c_cov, torch.eye(de + du, dtype=f64))
+        safe_mean = torch.where(mask[..., None], c_mean, 0.0)
+        safe_cov = torch.where(mask[..., None, None], c_cov, torch.eye(de + du, dtype=f64))
         return expected_saturating_cost(safe_mean, safe_cov, torch.zeros_like(c_mean), weight)
 
     cost = expected_cost(kept)

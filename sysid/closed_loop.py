@@ -195,12 +195,14 @@ def closed_loop(
     max_var: float = math.inf,
 ) -> ClosedLoopMoments:
     """Propagate ``K`` loops of the module docstring over ``steps`` steps, batched: one
-    controller and model, each loop its own start and (through the feedback's offsets) its
-    own goal. A lost loop leaves the batch; the others go on exactly as they would alone.
+    controller and model, each loop its own start and, through the feedback's per-loop
+    offsets and gains, its own goal and error frame. A lost loop leaves the batch; the
+    others go on as they would alone (to rounding).
 
     Args:
         step: the model's one-step moments in gain form.
-        feedback: the controller; its offsets ``(D,)``, ``(H, D)`` or per loop ``(K, H, D)``.
+        feedback: the controller; its offsets and output gains fixed, per step or per loop
+            and step (:class:`LinearFeedback`).
         start_mean: ``s_0`` ``(K, n)``, ``n = L_y Dy + (L_u - 1) Du + M``.
         start_cov: ``(K, n, n)``.
         steps: ``H``.
