@@ -219,8 +219,10 @@ def optimize_gains(
     start: tuple[Tensor, Tensor, Tensor],
     goal: Tensor,
     steps: int,
+    error_map: Tensor | None = None,
 ) -> tuple[Tensor, float, str | None]:
-    """L-BFGS on the mean expected cost per step (in :func:`gain_scale` units); a step that
+    """L-BFGS on the mean expected cost per step (in :func:`gain_scale` units), over every
+    pair when ``start``, ``goal`` and ``error_map`` hold ``K`` (:func:`predict`); a step that
     produces NaN or a failed factorization ends the search at the best finite gains.
 
     Returns:
@@ -237,7 +239,9 @@ def optimize_gains(
     def closure() -> Tensor:
         nonlocal best
         optimizer.zero_grad()
-        loss = predict(setup, params * scale, y_window, u_window, goal, var).cost.mean()
+        loss = predict(
+            setup, params * scale, y_window, u_window, goal, var, error_map=error_map
+        ).cost.mean()
         if not torch.isfinite(loss):
             raise FloatingPointError("expected cost is not finite")
         loss.backward()  # type: ignore[no-untyped-call]

@@ -1,0 +1,258 @@
+"""PILCO-PID for tracking (thesis Alg. 2 with Sec. 4.2.3-4.2.4 and 4.3.2): the race car
+learns to follow its track's target from zero gains.
+
+Each iteration fits PILCO-PID's GP-NARX (:data:`policies.pilco_pid.DYNAMICS_STRUCTURE`) on
+the rollouts cut into windows in their own frames, draws ``K`` training pairs (random 3 s
+sub-trajectories of the target, 0.2 m start offsets), optimizes the gains on their summed
+expected cost in one batched propagation, and drives the target from the track's start
+with the new gains for ``drive_seconds``: that rollout is the next data. The controller
+kept is the one whose drive cost least; :func:`lap_test` drives it on a fresh car.
+
+Shapes: ``K`` pairs, ``H`` steps; errors ``(lateral, heading, speed)``, commands
+``(throttle, steering)`` (:mod:`policies.track_following`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from policies.cost import saturating_cost
+from policies.pid import PIDController, PIDStructure
+from policies.pilco_pid import DYNAMICS_STRUCTURE, HeldPlant, optimize_gains
+from policies.plants.base import Rollout, run_episode, white_noise_rollouts
+from policies.plants.race_track import TargetTrajectory
+from policies.plants.racecar import RaceCar
+from policies.propagation import ClosedLoopSetup
+from policies.track_following import (
+    frame_windows,
+    racecar_structure,
+    target_errors,
+    training_pairs,
+)
+from sysid.narx import GPNARX
+
+F64 = torch.float64
+ERRORS = (0, 2, 3)
+"""The measured outputs the errors are made of (position, heading, speed): ``De = 3``."""
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """The tracking problem and its learning budget.
+
+    Args:
+        structure: gain structure (gains start at zero).
+        error_width: the saturating cost's widths of the lateral (m), heading (rad) and
+            speed (m/s) errors, ``Q = diag(1 / width^2)``.
+        command_width: of the throttle and steering (rad), ``R``.
+        hold: plant periods per controller period (2: 25 Hz).
+        history_y: ``L_y`` of the GP-NARX.
+        history_u: ``L_u``.
+        horizon_seconds: length of the training targets and of the model's data windows.
+        pairs: ``K`` training pairs per iteration.
+        drive_seconds: each iteration's rollout on the car.
+        random_rollouts: white-noise rollouts before the first iteration.
+        random_std: std of their commands.
+        max_iterations: policy iterations.
+        num_inducing: FITC inducing inputs.
+        gp_steps: L-BFGS iterations of the GP's hyperparameters.
+        policy_steps: L-BFGS iterations of the gains per iteration.
+        seed: seeds the car, the random rollouts, the training pairs and the GP.
+    """
+
+    structure: PIDStructure = field(default_factory=racecar_structure)
+    error_width: tuple[float, float, float] = (0.3, 0.3, 1.0)
+    command_width: tuple[float, float] = (1.0, 0.5)
+    hold: int = 2
+    history_y: int = 2
+    history_u: int = 2
+    horizon_seconds: float = 3.0
+    pairs: int = 8
+    drive_seconds: float = 10.0
+    random_rollouts: int = 4
+    random_std: float = 0.3
+    max_iterations: int = 30
+    num_inducing: int = 100
+    gp_steps: int = 100
+    policy_steps: int = 20
+    seed: int = 0
+
+    @property
+    def weight(self) -> torch.Tensor:
+        """``diag(Q, R)`` of eq. 55 on ``(e, u)``."""
+        widths = torch.tensor([*self.error_width, *self.command_width], dtype=F64)
+        return torch.diag(1 / widths**2)
+
+
+@dataclass
+class TrackingIteration:
+    """One policy iteration."""
+
+    theta: list[float]
+    predicted_cost: float
+    """Mean expected cost per step over the training pairs."""
+    experienced_cost: float
+    """Mean cost per step of the drive (:func:`drive_cost`)."""
+    lateral_rms: float
+    """Of the drive, m."""
+    rollout: Rollout
+    model: GPNARX
+    note: str | None = None
+
+
+@dataclass
+class TrackingResult:
+    """The whole learning run."""
+
+    rollouts: list[Rollout]
+    iterations: list[TrackingIteration] = field(default_factory=list)
+
+    @property
+    def interaction_seconds(self) -> float:
+        return float(sum(r.seconds for r in self.rollouts))
+
+    @property
+    def best(self) -> TrackingIteration:
+        """The iteration whose drive cost least."""
+        return min(self.iterations, key=lambda it: it.experienced_cost)
+
+
+@dataclass(frozen=True)
+class LapTest:
+    """A controller driving ``laps`` laps of the target from the track's start."""
+
+    laps: float
+    """Laps driven (arc length along the centre line over its length), up to the ones
+    asked for."""
+    completed: int
+    """Whole laps, at most the ``laps`` asked for."""
+    lateral_rms: float
+    lateral_max: float
+    seconds_off_track: float
+    """Time with the car farther than the track's half width from the centre line."""
+    lap_time: float | None
+    """Mean seconds per lap driven, or ``None`` before a whole lap."""
+    terminated: bool
+    """The car left the track area (2 m off)."""
+
+
+def follow(
+    plant: HeldPlant, structure: PIDStructure, theta: np.ndarray, target: TargetTrajectory
+) -> Rollout:
+    """Drive ``target`` (sampled at the controller's period) with the PID of gains
+    ``theta`` on the errors of :func:`policies.track_following.target_errors`."""
+    goal, error_map = target_errors(target)
+    last = len(goal) - 1
+    controller = PIDController(
+        structure, theta, plant.dt, ERRORS,
+        goal=lambda t: goal[min(round(t / plant.dt), last)],
+        error_map=lambda t: error_map[min(round(t / plant.dt), last)],
+    )  # fmt: skip
+    return run_episode(plant, controller, seconds=target.t[-1] + plant.dt)
+
+
+def drive_cost(rollout: Rollout, target: TargetTrajectory, config: TrackingConfig) -> float:
+    """Mean saturating cost per step of the drive's errors and commands; the steps it did
+    not drive (it left the track area) cost 1 each."""
+    goal, error_map = target_errors(target)
+    n = len(rollout.t)
+    errors = goal[:n] - np.einsum("tij,tj->ti", error_map[:n], rollout.y)
+    z = torch.as_tensor(np.concatenate([errors, rollout.u], 1))
+    cost = saturating_cost(z, torch.zeros_like(z), config.weight)
+    return float((cost.sum() + (len(target.t) - n)) / len(target.t))
+
+
+def lap_test(
+    theta: np.ndarray, config: TrackingConfig, seed: int, laps: int = 3, slack: float = 0.1
+) -> tuple[LapTest, Rollout]:
+    """``laps`` laps of the target from the track's start on a fresh car seeded by ``seed``,
+    given ``slack`` (10 %) more than their time at the target speed; the metrics cover the
+    drive up to the end of the last lap (or all of it, if it did not get there)."""
+    car = RaceCar(seed)
+    plant = HeldPlant(car, config.hold)
+    track = car.track
+    target = track.target(0.0, (1 + slack) * laps * track.lap_time(), plant.dt)
+    rollout = follow(plant, config.structure, theta, target)
+    s, lateral = track.project(rollout.y[:, 0], rollout.y[:, 1])
+    progress = np.unwrap(s / track.length * 2 * math.pi) / (2 * math.pi)
+    progress -= progress[0]
+    done = np.flatnonzero(progress >= laps)
+    end = int(done[0]) + 1 if len(done) else len(progress)
+    driven, lateral = float(progress[end - 1]), lateral[:end]
+    test = LapTest(
+        laps=driven,
+        completed=min(int(driven), laps),
+        lateral_rms=float(np.sqrt(np.mean(lateral**2))),
+        lateral_max=float(np.abs(lateral).max()),
+        seconds_off_track=float((np.abs(lateral) > track.half_width).sum() * plant.dt),
+        lap_time=end * plant.dt / driven if driven >= 1 else None,
+        terminated=rollout.terminated,
+    )
+    return test, rollout
+
+
+def _model(config: TrackingConfig, rollouts: list[Rollout]) -> GPNARX:
+    windows = frame_windows(rollouts, config.horizon_seconds)
+    model = GPNARX(
+        config.history_u, config.history_y, num_inducing=config.num_inducing,
+        num_steps=config.gp_steps, snr_max=500.0, lengthscale_max=100.0, seed=config.seed,
+        **DYNAMICS_STRUCTURE,  # type: ignore[arg-type]
+    )  # fmt: skip
+    usable = [w for w in windows if len(w.t) > max(config.history_u, config.history_y)]
+    model.fit([(torch.as_tensor(w.u), torch.as_tensor(w.y)) for w in usable])
+    return model
+
+
+def run_tracking(
+    car: RaceCar,
+    config: TrackingConfig,
+    callback: Callable[[int, TrackingIteration], None] | None = None,
+) -> TrackingResult:
+    """Alg. 2 for tracking from zero gains (module docstring)."""
+    plant = HeldPlant(car, config.hold)
+    rng = np.random.default_rng(config.seed)
+    noise = white_noise_rollouts(plant, config.random_rollouts, config.random_std, config.seed)
+    result = TrackingResult(rollouts=noise)
+    theta = torch.zeros(config.structure.num_parameters, dtype=F64)
+    drive = car.track.target(0.0, config.drive_seconds, plant.dt)
+    for k in range(config.max_iterations):
+        model = _model(config, result.rollouts)
+        assert model.posterior is not None
+        setup = ClosedLoopSetup(
+            step=model.step(), noise=model.posterior.noise, history_y=config.history_y,
+            history_u=config.history_u, structure=config.structure, error_index=ERRORS,
+            dt=plant.dt, limit=torch.as_tensor(car.command_limit, dtype=F64),
+            error_weight=config.weight[:3, :3], command_weight=config.weight[3:, 3:],
+        )  # fmt: skip
+        pairs = training_pairs(
+            car.track, config.pairs, rng, seconds=config.horizon_seconds, dt=plant.dt,
+            sensor_var=car.noise**2 / config.hold, history_y=config.history_y,
+            history_u=config.history_u,
+        )  # fmt: skip
+        start = tuple(torch.as_tensor(a) for a in (pairs.y_window, pairs.u_window,
+                                                   pairs.window_var))  # fmt: skip
+        theta, predicted, note = optimize_gains(
+            setup, theta, start, torch.as_tensor(pairs.goal), config.policy_steps,  # type: ignore[arg-type]
+            error_map=torch.as_tensor(pairs.error_map),
+        )  # fmt: skip
+        rollout = follow(plant, config.structure, theta.numpy(), drive)
+        result.rollouts.append(rollout)
+        _, lateral = car.track.project(rollout.y[:, 0], rollout.y[:, 1])
+        iteration = TrackingIteration(
+            theta=theta.tolist(),
+            predicted_cost=predicted,
+            experienced_cost=drive_cost(rollout, drive, config),
+            lateral_rms=float(np.sqrt(np.mean(lateral**2))),
+            rollout=rollout,
+            model=model,
+            note="; ".join(n for n in (model.fit_note, note) if n) or None,
+        )
+        result.iterations.append(iteration)
+        if callback is not None:
+            callback(k, iteration)
+    return result
