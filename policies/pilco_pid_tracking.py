@@ -183,7 +183,8 @@ def lap_test(
     progress -= progress[0]
     done = np.flatnonzero(progress >= laps)
     end = int(done[0]) + 1 if len(done) else len(progress)
-    driven, lateral = float(progress[end - 1]), lateral[:end]
+    # a car that left the track at the start may project behind it: no negative laps
+    driven, lateral = max(float(progress[end - 1]), 0.0), lateral[:end]
     test = LapTest(
         laps=driven,
         completed=min(int(driven), laps),

@@ -200,7 +200,10 @@ def bench_plant_model_command(
 def bench_pilco_pid_command(
     plant: Annotated[
         str,
-        typer.Option(help="cartpole-lag, cartpole-latent, inverted-pendulum, double-integrator."),
+        typer.Option(
+            help="cartpole-lag, cartpole-latent, inverted-pendulum, double-integrator, or "
+            "racecar (tracking its track; pilco-pid only so far)."
+        ),
     ] = ("cartpole-lag"),
     seeds: Annotated[str, typer.Option(help="A count N (seeds 1..N) or a list '1,2,3'.")] = "5",
     methods: Annotated[str, typer.Option(help="Comma-separated: pilco-pid, bayes-opt.")] = (
@@ -218,11 +221,38 @@ def bench_pilco_pid_command(
     resume: ResumeOption = False,
 ) -> None:
     """PILCO-PID and Bayesian optimization from zero gains per seed: rollouts and interaction
-    time to success, final cost and gains; JSON, figures, MLflow runs."""
-    _check_pilco_plant(plant)
+    time to success, final cost and gains; JSON, figures, MLflow runs. On racecar: PILCO-PID
+    learning to follow the track, and a 3-lap test of each seed's best controller."""
     method_list = split_list(methods)
     if unknown := [m for m in method_list if m not in ("pilco-pid", "bayes-opt")]:
         raise typer.BadParameter(f"unknown methods {unknown} (known: pilco-pid, bayes-opt)")
+    if plant == "racecar":
+        if method_list != ["pilco-pid"]:
+            raise typer.BadParameter(
+                "on racecar only pilco-pid is built so far: pass --methods pilco-pid"
+            )
+        check_runner(runner)
+        check_tracking()
+        use_prefect()
+        from pipelines.flows.bench_racecar import run_benchmark as run_racecar
+
+        try:
+            tracked = run_racecar(
+                parse_seeds(seeds), str(json_path), iterations, runner=runner,  # type: ignore[arg-type]
+                workers=workers, resume=resume,
+            )  # fmt: skip
+        except DataError as error:
+            fail(error)
+        for entry in tracked["summary"]:
+            console.print(
+                f"racecar {entry['method']}: {entry['successes']}/{entry['seeds']} seeds drove "
+                f"3 laps without leaving the track; interaction s "
+                f"{entry['interaction_seconds_mean']:.1f} ({entry['interaction_seconds_std']:.1f})",
+                highlight=False, soft_wrap=True,
+            )  # fmt: skip
+        console.print(f"wrote {json_path} and its figures; runs in MLflow", highlight=False)
+        return
+    _check_pilco_plant(plant)
     check_runner(runner)
     check_tracking()
     use_prefect()
