@@ -146,7 +146,7 @@ def test_a_signal_stops_a_benchmark_within_5_s_and_leaves_no_process(
     start = time.monotonic()
     _, err = long_benchmark.communicate(timeout=30)
     assert time.monotonic() - start < 5.0
-    assert long_benchmark.returncode == code
+    assert long_benchmark.returncode == code, err  # what it printed, when it fails
     assert f"interrupted ({signal.Signals(signum).name})" in err and "Traceback" not in err
     assert _gone_within(children, 2.0) == []
 
