@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -144,7 +145,23 @@ class PilcoPidResult:
         return bool(self.iterations) and self.iterations[-1].success
 
 
-def fit_dynamics(rollouts: list[Rollout], config: PilcoPidConfig) -> GPNARX:
+class ModelBudget(Protocol):
+    """What PILCO-PID's GP-NARX takes from a configuration (:class:`PilcoPidConfig`, or the
+    tracking loop's :class:`policies.pilco_pid_tracking.TrackingConfig`)."""
+
+    @property
+    def history_u(self) -> int: ...
+    @property
+    def history_y(self) -> int: ...
+    @property
+    def num_inducing(self) -> int: ...
+    @property
+    def gp_steps(self) -> int: ...
+    @property
+    def seed(self) -> int: ...
+
+
+def fit_dynamics(rollouts: list[Rollout], config: ModelBudget) -> GPNARX:
     """GP-NARX on output differences from every rollout, in physical units: a least-squares
     linear part, the GP on its residual (standardized inside), PILCO's curbs."""
     recordings = [
@@ -163,7 +180,7 @@ DYNAMICS_STRUCTURE = {"target": "change", "linear": True, "standardize": True}
 """PILCO-PID's GP-NARX options (thesis Sec. 4.3.1), also what a saved model is loaded with."""
 
 
-def dynamics_model(config: PilcoPidConfig) -> GPNARX:
+def dynamics_model(config: ModelBudget) -> GPNARX:
     """The untrained GP-NARX of :func:`fit_dynamics`."""
     return GPNARX(
         config.history_u, config.history_y, num_inducing=config.num_inducing,

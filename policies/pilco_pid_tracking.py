@@ -1,7 +1,7 @@
 """PILCO-PID for tracking (thesis Alg. 2 with Sec. 4.2.3-4.2.4 and 4.3.2): the race car
 learns to follow its track's target from zero gains.
 
-Each iteration fits PILCO-PID's GP-NARX (:data:`policies.pilco_pid.DYNAMICS_STRUCTURE`) on
+Each iteration fits PILCO-PID's GP-NARX (:func:`policies.pilco_pid.fit_dynamics`) on
 the rollouts cut into windows in their own frames, draws ``K`` training pairs (random 3 s
 sub-trajectories of the target, 0.2 m start offsets), optimizes the gains on their summed
 expected cost in one batched propagation, and drives the target from the track's start
@@ -23,7 +23,7 @@ import torch
 
 from policies.cost import saturating_cost
 from policies.pid import PIDController, PIDStructure
-from policies.pilco_pid import DYNAMICS_STRUCTURE, HeldPlant, optimize_gains
+from policies.pilco_pid import HeldPlant, fit_dynamics, optimize_gains
 from policies.plants.base import Rollout, run_episode, white_noise_rollouts
 from policies.plants.race_track import TargetTrajectory
 from policies.plants.racecar import RaceCar
@@ -197,18 +197,6 @@ def lap_test(
     return test, rollout
 
 
-def _model(config: TrackingConfig, rollouts: list[Rollout]) -> GPNARX:
-    windows = frame_windows(rollouts, config.horizon_seconds)
-    model = GPNARX(
-        config.history_u, config.history_y, num_inducing=config.num_inducing,
-        num_steps=config.gp_steps, snr_max=500.0, lengthscale_max=100.0, seed=config.seed,
-        **DYNAMICS_STRUCTURE,  # type: ignore[arg-type]
-    )  # fmt: skip
-    usable = [w for w in windows if len(w.t) > max(config.history_u, config.history_y)]
-    model.fit([(torch.as_tensor(w.u), torch.as_tensor(w.y)) for w in usable])
-    return model
-
-
 def run_tracking(
     car: RaceCar,
     config: TrackingConfig,
@@ -222,7 +210,7 @@ def run_tracking(
     theta = torch.zeros(config.structure.num_parameters, dtype=F64)
     drive = car.track.target(0.0, config.drive_seconds, plant.dt)
     for k in range(config.max_iterations):
-        model = _model(config, result.rollouts)
+        model = fit_dynamics(frame_windows(result.rollouts, config.horizon_seconds), config)
         assert model.posterior is not None
         setup = ClosedLoopSetup(
             step=model.step(), noise=model.posterior.noise, history_y=config.history_y,

@@ -74,15 +74,15 @@ def track_job(seed: int, iterations: int, overrides: dict[str, Any]) -> dict[str
         result = run_tracking(RaceCar(seed), config)
     best = result.best
     k = result.iterations.index(best)
-    test, _ = lap_test(np.array(best.theta), config, LAP_TEST_SEED + seed)
-    # the driven paths of the first, a middle and the final iteration (Fig. 20)
+    # the best controller's lap test, and the driven paths of the first, a middle and the
+    # final iteration (Fig. 20): each iteration driven once
     picks = sorted({0, len(result.iterations) // 2, len(result.iterations) - 1})
-    paths = {
-        str(p): lap_test(np.array(result.iterations[p].theta), config, LAP_TEST_SEED + seed)[1]
-        .y[:, :2]
-        .tolist()
-        for p in picks
+    laps = {
+        p: lap_test(np.array(result.iterations[p].theta), config, LAP_TEST_SEED + seed)
+        for p in {*picks, k}
     }
+    test = laps[k][0]
+    paths = {str(p): laps[p][1].y[:, :2].tolist() for p in picks}
     row = TrackingRow(
         method="pilco-pid", seed=seed, iterations=len(result.iterations),
         rollouts=len(result.rollouts), interaction_seconds=result.interaction_seconds,
