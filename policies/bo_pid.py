@@ -5,10 +5,12 @@ as in PILCO-PID: every rollout, its interaction seconds, and the same success cr
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 
 from policies.pid import PIDController
 from policies.pilco_pid import (
@@ -52,20 +54,19 @@ class BayesOptResult:
 
 # it seeds torch's global generator: the caller's state is put back
 @generators_restored()
-def tune_by_bayesian_optimization(
-    plant: Plant,
-    config: PilcoPidConfig,
+def bayesian_optimization(
+    evaluate: Callable[[NDArray[np.float64]], Evaluation],
+    scale: torch.Tensor,
     *,
-    budget: int,
-    seconds: float = 0.0,
-    max_rollouts: int = 100,
+    seed: int,
+    initial: int,
+    spent: Callable[[BayesOptResult], bool],
     bound: float = 2.0,
 ) -> BayesOptResult:
-    """Minimize the experienced cost over gains in ``[-bound, bound]`` natural units
-    (:func:`~policies.pilco_pid.gain_scale`), ``config.random_rollouts`` Sobol points first,
-    stopping at the first success, or once it has run ``budget`` rollouts and ``seconds``
-    of plant time (both: a falling controller spends a second where a balancing one spends
-    twenty), and after ``max_rollouts`` at most."""
+    """Minimize ``evaluate``'s experienced cost over gains ``theta = x * scale`` with ``x``
+    in ``[-bound, bound]`` natural units (``scale`` ``(P,)``): ``initial`` scrambled Sobol
+    points first, then one log-expected-improvement candidate at a time, until ``spent`` or
+    the first success."""
     from botorch.acquisition.analytic import LogExpectedImprovement
     from botorch.fit import fit_gpytorch_mll
     from botorch.models import SingleTaskGP
@@ -74,25 +75,14 @@ def tune_by_bayesian_optimization(
     from gpytorch.mlls import ExactMarginalLogLikelihood
     from torch.quasirandom import SobolEngine
 
-    held = HeldPlant(plant, config.hold)
-    dim = config.structure.num_parameters
-    limit = torch.as_tensor(held.command_limit, dtype=F64)
-    scale = gain_scale(config.structure, limit, torch.diag(torch.tensor(config.error_weight)))
+    dim = int(scale.shape[0])
     bounds = torch.stack([-bound * torch.ones(dim, dtype=F64), bound * torch.ones(dim, dtype=F64)])
-    steps = round(config.horizon_seconds / held.dt)
     result = BayesOptResult()
-    torch.manual_seed(config.seed)
-    sobol = SobolEngine(dim, scramble=True, seed=config.seed)  # type: ignore[no-untyped-call]
-    initial = sobol.draw(config.random_rollouts).to(F64)
-    candidates = [bounds[0] + (bounds[1] - bounds[0]) * row for row in initial]
+    torch.manual_seed(seed)
+    sobol = SobolEngine(dim, scramble=True, seed=seed)  # type: ignore[no-untyped-call]
+    candidates = [bounds[0] + (bounds[1] - bounds[0]) * row for row in sobol.draw(initial).to(F64)]
     xs: list[torch.Tensor] = []
-
-    def spent() -> bool:
-        count = len(result.evaluations)
-        used = count >= budget and result.interaction_seconds >= seconds
-        return used or count >= max_rollouts
-
-    while not spent():
+    while not spent(result):
         if candidates:
             x = candidates.pop(0)
         else:
@@ -107,17 +97,44 @@ def tune_by_bayesian_optimization(
             x, _ = optimize_acqf(acquisition, bounds, q=1, num_restarts=8, raw_samples=256)
             x = x[0].detach()
         xs.append(x)
-        theta = (x * scale).numpy()
-        controller = PIDController(config.structure, theta, held.dt, config.error_index)
-        rollout = run_episode(held, controller)  # the plant clips
-        goal = np.zeros(len(config.error_index))
-        evaluation = Evaluation(
-            theta.tolist(),
-            rollout_cost(rollout, config, steps),
-            succeeded(rollout, config, goal),
-            rollout,
-        )
+        evaluation = evaluate((x * scale).numpy())
         result.evaluations.append(evaluation)
         if evaluation.success:
             break
     return result
+
+
+def tune_by_bayesian_optimization(
+    plant: Plant,
+    config: PilcoPidConfig,
+    *,
+    budget: int,
+    seconds: float = 0.0,
+    max_rollouts: int = 100,
+    bound: float = 2.0,
+) -> BayesOptResult:
+    """:func:`bayesian_optimization` of a balancing PID's gains on ``plant``, from
+    ``config.random_rollouts`` Sobol points, stopping at the first success, or once it has
+    run ``budget`` rollouts and ``seconds`` of plant time (both: a falling controller spends
+    a second where a balancing one spends twenty), and after ``max_rollouts`` at most."""
+    held = HeldPlant(plant, config.hold)
+    limit = torch.as_tensor(held.command_limit, dtype=F64)
+    scale = gain_scale(config.structure, limit, torch.diag(torch.tensor(config.error_weight)))
+    steps = round(config.horizon_seconds / held.dt)
+    goal = np.zeros(len(config.error_index))
+
+    def evaluate(theta: NDArray[np.float64]) -> Evaluation:
+        controller = PIDController(config.structure, theta, held.dt, config.error_index)
+        rollout = run_episode(held, controller)  # the plant clips
+        cost = rollout_cost(rollout, config, steps)
+        return Evaluation(theta.tolist(), cost, succeeded(rollout, config, goal), rollout)
+
+    def spent(result: BayesOptResult) -> bool:
+        count = len(result.evaluations)
+        used = count >= budget and result.interaction_seconds >= seconds
+        return used or count >= max_rollouts
+
+    return bayesian_optimization(
+        evaluate, scale, seed=config.seed, initial=config.random_rollouts, spent=spent,
+        bound=bound,
+    )  # fmt: skip

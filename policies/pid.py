@@ -16,6 +16,7 @@ References:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,7 +24,7 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
-from sysid.closed_loop import LinearFeedback
+from sysid.closed_loop import LinearFeedback, ScheduledGains
 
 
 @dataclass(frozen=True)
@@ -77,6 +78,33 @@ class PIDStructure:
         return gains.index_put((rows, cols), theta)
 
 
+@dataclass(frozen=True)
+class GainSchedule:
+    """Gains affine in one measured output (thesis eq. 57 with ``K(x)`` linear in a
+    scheduling variable): ``K(y) = K(theta_0) + sigma(y) K(theta_1)`` with
+    ``sigma(y) = (y[output] - reference) / scale`` and ``theta = (theta_0, theta_1)``, both
+    of the one :class:`PIDStructure` (so ``2 P`` parameters). ``reference`` and ``scale``
+    are chosen so that ``sigma`` spans about ``[-1, 1]`` over the operating range: the
+    gains' natural units (:func:`policies.pilco_pid.gain_scale`) then hold for both."""
+
+    output: int
+    reference: float
+    scale: float
+
+    def __post_init__(self) -> None:
+        if not self.scale > 0:
+            raise ValueError(f"the gain schedule's scale must be positive, not {self.scale}")
+
+    def variable(self, y: NDArray[np.float64]) -> float:
+        """``sigma(y)`` of the measurement ``y`` ``(Dy,)``."""
+        return float((y[self.output] - self.reference) / self.scale)
+
+
+def parameter_count(structure: PIDStructure, schedule: GainSchedule | None) -> int:
+    """Length of ``theta``: ``P``, or ``2 P`` when scheduled."""
+    return structure.num_parameters * (1 if schedule is None else 2)
+
+
 def cartpole_structure() -> PIDStructure:
     """The thesis' PID (cart position) + PD (pole angle) on one acceleration command, errors
     ``(x, theta)``: ``theta = (Kp_x, Ki_x, Kd_x, Kp_theta, Kd_theta)`` (eq. 43, Sec. 4.3.1)."""
@@ -107,6 +135,7 @@ def pid_feedback(
     goal: Tensor,
     limit: Tensor | None,
     error_map: Tensor | None = None,
+    schedule: GainSchedule | None = None,
 ) -> LinearFeedback:
     """The PID law of eq. 32 as a linear feedback with memory ``c = (e_{t-1}, I_{t-1})``
     (eqs. 33-40): with ``e_t = g_t - P y_t``, ``I_t = I_{t-1} + dT e_t`` and
@@ -129,7 +158,28 @@ def pid_feedback(
             that moves with the goal (a race car's lateral error is the normal of the
             target's heading times the position error), ``goal`` in that frame; default the
             selection of ``error_index``.
+        schedule: gains affine in a measured output, ``theta`` ``(2 P,)``: the law above
+            with ``theta_0`` plus ``sigma(y_t)`` times it with ``theta_1``
+            (:class:`sysid.closed_loop.ScheduledGains`; the memory does not depend on them).
     """
+    if schedule is not None:
+        count = structure.num_parameters
+        if theta.shape != (2 * count,):
+            raise ValueError(
+                f"scheduled gains of shape {tuple(theta.shape)} do not fit 2 x {count} "
+                f"parameters of {structure.names}"
+            )
+        base, slope = (
+            pid_feedback(structure, part, error_index, output_dim, dt, goal, limit, error_map)
+            for part in (theta[:count], theta[count:])
+        )
+        weight = torch.zeros(output_dim, dtype=goal.dtype)
+        weight[schedule.output] = 1 / schedule.scale
+        return dataclasses.replace(base, scheduled=ScheduledGains(
+            weight=weight, bias=torch.tensor(-schedule.reference / schedule.scale,
+                                             dtype=goal.dtype),
+            memory_gain=slope.memory_gain, output_gain=slope.output_gain, offset=slope.offset,
+        ))  # fmt: skip
     de, dtype = len(error_index), goal.dtype
     k = structure.gain_matrix(theta)
     kp, ki, kd = k[:, :de], k[:, de : 2 * de], k[:, 2 * de :]
@@ -159,6 +209,7 @@ class PIDController:
         goal: desired outputs ``(t) -> (De,)``; ``None``: zero.
         error_map: ``(t) -> P_t`` ``(De, Dy)``, errors ``goal(t) - P_t y`` in a frame that
             moves with the goal (:func:`pid_feedback`); ``None``: ``error_index``'s outputs.
+        schedule: gains affine in a measured output (``theta`` ``(2 P,)``), or ``None``.
     """
 
     structure: PIDStructure
@@ -167,9 +218,18 @@ class PIDController:
     error_index: tuple[int, ...]
     goal: object = None
     error_map: object = None
+    schedule: GainSchedule | None = None
 
     def __post_init__(self) -> None:
-        self.gains = self.structure.gain_matrix(torch.as_tensor(self.theta)).numpy()
+        theta = torch.as_tensor(self.theta)
+        count = self.structure.num_parameters
+        if self.schedule is not None and theta.shape != (2 * count,):
+            raise ValueError(
+                f"scheduled gains need 2 x {count} parameters, not {tuple(theta.shape)}"
+            )
+        self.gains = self.structure.gain_matrix(theta[:count]).numpy()
+        # K(theta_1), zero for a static PID
+        self.slope = self.structure.gain_matrix(theta[count:]).numpy() if self.schedule else 0.0
         self.previous: NDArray[np.float64] | None = None
         self.integral = np.zeros(len(self.error_index))
 
@@ -188,7 +248,8 @@ class PIDController:
         self.integral = self.integral + self.dt * error
         derivative = (error - self.previous) / self.dt
         self.previous = error
-        command: NDArray[np.float64] = self.gains @ np.concatenate(
-            [error, self.integral, derivative]
-        )
+        gains = self.gains
+        if self.schedule is not None:
+            gains = gains + self.schedule.variable(y) * self.slope
+        command: NDArray[np.float64] = gains @ np.concatenate([error, self.integral, derivative])
         return command

@@ -247,6 +247,8 @@ def optimize_gains(
     """
     y_window, u_window, var = start
     scale = gain_scale(setup.structure, setup.limit, setup.error_weight)
+    if setup.schedule is not None:  # sigma spans about [-1, 1]: the same units
+        scale = scale.repeat(2)
     params = (theta / scale).clone().requires_grad_(True)
     optimizer = torch.optim.LBFGS(
         [params], lr=1.0, max_iter=steps, history_size=20, line_search_fn="strong_wolfe"

@@ -6,7 +6,10 @@ the rollouts cut into windows in their own frames, draws ``K`` training pairs (r
 sub-trajectories of the target, 0.2 m start offsets), optimizes the gains on their summed
 expected cost in one batched propagation, and drives the target from the track's start
 with the new gains for ``drive_seconds``: that rollout is the next data. The controller
-kept is the one whose drive cost least; :func:`lap_test` drives it on a fresh car.
+kept is the one whose drive cost least; :func:`lap_test` drives it on a fresh car. The
+gains are static, or affine in the measured speed (``TrackingConfig.scheduled``, thesis
+eq. 57). :func:`tune_tracking_by_bayesian_optimization` is the model-free baseline with
+the same interaction budget.
 
 Shapes: ``K`` pairs, ``H`` steps; errors ``(lateral, heading, speed)``, commands
 ``(throttle, steering)`` (:mod:`policies.track_following`).
@@ -21,16 +24,18 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from policies.bo_pid import BayesOptResult, Evaluation, bayesian_optimization
 from policies.cost import saturating_cost
-from policies.pid import PIDController, PIDStructure
-from policies.pilco_pid import HeldPlant, fit_dynamics, optimize_gains
+from policies.pid import GainSchedule, PIDController, PIDStructure, parameter_count
+from policies.pilco_pid import HeldPlant, fit_dynamics, gain_scale, optimize_gains
 from policies.plants.base import Rollout, run_episode, white_noise_rollouts
-from policies.plants.race_track import TargetTrajectory
+from policies.plants.race_track import RaceTrack, TargetTrajectory
 from policies.plants.racecar import RaceCar
 from policies.propagation import ClosedLoopSetup
 from policies.track_following import (
     frame_windows,
     racecar_structure,
+    speed_schedule,
     target_errors,
     training_pairs,
 )
@@ -63,6 +68,9 @@ class TrackingConfig:
         gp_steps: L-BFGS iterations of the GP's hyperparameters.
         policy_steps: L-BFGS iterations of the gains per iteration.
         seed: seeds the car, the random rollouts, the training pairs and the GP.
+        scheduled: gains affine in the measured speed
+            (:func:`policies.track_following.speed_schedule`, twice the parameters, all
+            starting at zero), or static.
     """
 
     structure: PIDStructure = field(default_factory=racecar_structure)
@@ -81,6 +89,11 @@ class TrackingConfig:
     gp_steps: int = 100
     policy_steps: int = 20
     seed: int = 0
+    scheduled: bool = False
+
+    def schedule(self, track: RaceTrack) -> GainSchedule | None:
+        """The gain schedule on ``track``, or ``None`` for the static PID."""
+        return speed_schedule(track) if self.scheduled else None
 
     @property
     def weight(self) -> torch.Tensor:
@@ -142,16 +155,18 @@ class LapTest:
 
 
 def follow(
-    plant: HeldPlant, structure: PIDStructure, theta: np.ndarray, target: TargetTrajectory
-) -> Rollout:
+    plant: HeldPlant, structure: PIDStructure, theta: np.ndarray, target: TargetTrajectory,
+    schedule: GainSchedule | None = None,
+) -> Rollout:  # fmt: skip
     """Drive ``target`` (sampled at the controller's period) with the PID of gains
-    ``theta`` on the errors of :func:`policies.track_following.target_errors`."""
+    ``theta`` on the errors of :func:`policies.track_following.target_errors`, its gains
+    scheduled by ``schedule`` (``theta`` then ``(2 P,)``) or static."""
     goal, error_map = target_errors(target)
     last = len(goal) - 1
     controller = PIDController(
         structure, theta, plant.dt, ERRORS,
         goal=lambda t: goal[min(round(t / plant.dt), last)],
-        error_map=lambda t: error_map[min(round(t / plant.dt), last)],
+        error_map=lambda t: error_map[min(round(t / plant.dt), last)], schedule=schedule,
     )  # fmt: skip
     return run_episode(plant, controller, seconds=target.t[-1] + plant.dt)
 
@@ -177,7 +192,7 @@ def lap_test(
     plant = HeldPlant(car, config.hold)
     track = car.track
     target = track.target(0.0, (1 + slack) * laps * track.lap_time(), plant.dt)
-    rollout = follow(plant, config.structure, theta, target)
+    rollout = follow(plant, config.structure, theta, target, config.schedule(track))
     s, lateral = track.project(rollout.y[:, 0], rollout.y[:, 1])
     progress = np.unwrap(s / track.length * 2 * math.pi) / (2 * math.pi)
     progress -= progress[0]
@@ -207,7 +222,8 @@ def run_tracking(
     rng = np.random.default_rng(config.seed)
     noise = white_noise_rollouts(plant, config.random_rollouts, config.random_std, config.seed)
     result = TrackingResult(rollouts=noise)
-    theta = torch.zeros(config.structure.num_parameters, dtype=F64)
+    schedule = config.schedule(car.track)
+    theta = torch.zeros(parameter_count(config.structure, schedule), dtype=F64)
     drive = car.track.target(0.0, config.drive_seconds, plant.dt)
     for k in range(config.max_iterations):
         model = fit_dynamics(frame_windows(result.rollouts, config.horizon_seconds), config)
@@ -217,6 +233,7 @@ def run_tracking(
             history_u=config.history_u, structure=config.structure, error_index=ERRORS,
             dt=plant.dt, limit=torch.as_tensor(car.command_limit, dtype=F64),
             error_weight=config.weight[:3, :3], command_weight=config.weight[3:, 3:],
+            schedule=schedule,
         )  # fmt: skip
         pairs = training_pairs(
             car.track, config.pairs, rng, seconds=config.horizon_seconds, dt=plant.dt,
@@ -229,7 +246,7 @@ def run_tracking(
             setup, theta, start, torch.as_tensor(pairs.goal), config.policy_steps,  # type: ignore[arg-type]
             error_map=torch.as_tensor(pairs.error_map),
         )  # fmt: skip
-        rollout = follow(plant, config.structure, theta.numpy(), drive)
+        rollout = follow(plant, config.structure, theta.numpy(), drive, schedule)
         result.rollouts.append(rollout)
         _, lateral = car.track.project(rollout.y[:, 0], rollout.y[:, 1])
         iteration = TrackingIteration(
@@ -245,3 +262,30 @@ def run_tracking(
         if callback is not None:
             callback(k, iteration)
     return result
+
+
+def tune_tracking_by_bayesian_optimization(
+    car: RaceCar, config: TrackingConfig, seconds: float, bound: float = 2.0
+) -> BayesOptResult:
+    """The model-free baseline on the track: Bayesian optimization
+    (:func:`policies.bo_pid.bayesian_optimization`) of the same gains, static or scheduled,
+    each candidate driven like one of PILCO-PID's iterations (``drive_seconds`` of the
+    target from the track's start) and judged by its :func:`drive_cost`, until the drives
+    have spent ``seconds`` on the car (PILCO-PID's interaction time, its white-noise rollouts
+    included). A drive never counts as a success: the lap test judges the best one."""
+    plant = HeldPlant(car, config.hold)
+    schedule = config.schedule(car.track)
+    limit = torch.as_tensor(car.command_limit, dtype=F64)
+    scale = gain_scale(config.structure, limit, config.weight[:3, :3])
+    if schedule is not None:
+        scale = scale.repeat(2)
+    drive = car.track.target(0.0, config.drive_seconds, plant.dt)
+
+    def evaluate(theta: np.ndarray) -> Evaluation:
+        rollout = follow(plant, config.structure, theta, drive, schedule)
+        return Evaluation(theta.tolist(), drive_cost(rollout, drive, config), False, rollout)
+
+    return bayesian_optimization(
+        evaluate, scale, seed=config.seed, initial=config.random_rollouts,
+        spent=lambda result: result.interaction_seconds >= seconds, bound=bound,
+    )  # fmt: skip

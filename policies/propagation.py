@@ -31,7 +31,7 @@ import torch
 from torch import Tensor
 
 from policies.cost import expected_saturating_cost
-from policies.pid import PIDStructure, error_selection, pid_feedback
+from policies.pid import GainSchedule, PIDStructure, error_selection, pid_feedback
 from sysid.closed_loop import apply_map, closed_loop
 from sysid.simulate import Step
 
@@ -57,6 +57,8 @@ class ClosedLoopSetup:
     """``Q`` on the errors, ``(De, De)``."""
     command_weight: Tensor
     """``R`` on the commands, ``(Du, Du)``."""
+    schedule: GainSchedule | None = None
+    """Gains affine in a measured output (``theta`` ``(2 P,)``), or ``None``."""
 
     @property
     def output_dim(self) -> int:
@@ -99,7 +101,7 @@ def predict(
 
     Args:
         setup: the problem.
-        theta: gains ``(P,)``.
+        theta: gains ``(P,)``, or ``(2 P,)`` with ``setup.schedule``.
         y_window: the last ``L_y`` measured outputs, newest first, ``(K, L_y, Dy)``.
         u_window: the last ``L_u - 1`` commands, newest first, ``(K, L_u - 1, Du)``.
         goal: desired controlled outputs per step, ``(K, H, De)`` (``goal[:, 0]`` now).
@@ -149,7 +151,7 @@ def predict(
     mean = torch.cat([y_window.reshape(pairs, -1), u_window.reshape(pairs, -1), e0,
                       torch.zeros(pairs, de, dtype=f64)], -1)  # fmt: skip
     feedback = pid_feedback(setup.structure, theta, setup.error_index, dy, setup.dt, goal,
-                            setup.limit, error_map)  # fmt: skip
+                            setup.limit, error_map, setup.schedule)  # fmt: skip
     loop = closed_loop(
         setup.step, feedback, mean, (start * var[:, None, :]) @ start.mT, horizon,
         history_y=ly, history_u=lu, feedback_noise=setup.noise,

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from policies.pid import PIDStructure
+from policies.pid import GainSchedule, PIDStructure
 from policies.plants.base import Rollout
 from policies.plants.race_track import RaceTrack, TargetTrajectory
 
@@ -55,6 +55,13 @@ def racecar_structure() -> PIDStructure:
         ("Kp_head_to_throttle", 0, 1),
     )
     return PIDStructure(2, 3, entries)
+
+
+def speed_schedule(track: RaceTrack) -> GainSchedule:
+    """Gains affine in the measured speed (thesis eq. 57), ``sigma`` from -1 at the track's
+    slowest target speed to +1 at its fastest."""
+    low, high = float(track.speed.min()), float(track.speed.max())
+    return GainSchedule(output=3, reference=(low + high) / 2, scale=(high - low) / 2)
 
 
 def target_errors(target: TargetTrajectory) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

@@ -20,6 +20,13 @@ with ``x`` the model's outputs (GP-NARX: the measured ones; MSGP: the latent one
 
 No approximation enters beyond moment matching itself and, between two clipped commands,
 :func:`clip_moments`' covariance.
+
+A gain-scheduled controller (:class:`ScheduledGains`, thesis eq. 57) adds
+``sigma_t (G_c c_{t-1} + G_y y_t + g_t)`` with ``sigma_t`` linear in ``y_t``: the command is
+then a quadratic form of the Gaussian state, whose mean, covariance and covariance with the
+state are exact (:func:`bilinear_moments`). The one approximation it adds: from the clip
+on, the joint of the state and that command is taken as the Gaussian with these moments
+(the clip's Stein covariance and the model's step assume it).
 """
 
 from __future__ import annotations
@@ -74,10 +81,76 @@ def clip_moments(mean: Tensor, cov: Tensor, limit: Tensor) -> tuple[Tensor, Tens
     return out_mean, out_cov, factor
 
 
+def bilinear_moments(
+    mean: Tensor, cov: Tensor, schedule: Tensor, schedule_offset: Tensor,
+    gain: Tensor, offset: Tensor,
+) -> tuple[Tensor, Tensor, Tensor]:  # fmt: skip
+    r"""Exact moments of ``p q`` for ``w ~ N(mean, cov)``, ``p = b . w + beta`` (a scalar) and
+    ``q = G w + g``: a gain that is affine in a scheduling variable ``p`` acting on a linear
+    ``q`` (eq. 57). By Isserlis' theorem, with ``c = Cov(q, p) = G S b``:
+
+    .. math::
+        E[pq] = \mu_p \mu_q + c, \qquad
+        Cov(w, pq) = S b \mu_q^T + \mu_p S G^T,
+
+        Cov(pq) = (\mu_p^2 + \sigma_p^2) G S G^T + \mu_p (c \mu_q^T + \mu_q c^T)
+                  + \sigma_p^2 \mu_q \mu_q^T + c c^T
+
+    (the third central moments of a Gaussian vanish). ``pq`` is not Gaussian; these are its
+    first two moments and its covariance with ``w``, all exact.
+
+    Args:
+        mean: ``(A, n)``.
+        cov: ``(A, n, n)``.
+        schedule: ``b`` ``(n,)``.
+        schedule_offset: ``beta``, a scalar tensor.
+        gain: ``G`` ``(Du, n)`` or per batch ``(A, Du, n)``.
+        offset: ``g`` ``(A, Du)``.
+
+    Returns:
+        ``E[pq]`` ``(A, Du)``, ``Cov(pq)`` ``(A, Du, Du)`` and ``Cov(w, pq)`` ``(A, n, Du)``.
+    """
+    sb = cov @ schedule  # (A, n)
+    p_mean, p_var = mean @ schedule + schedule_offset, sb @ schedule  # (A,)
+    q_mean = apply_map(gain, mean) + offset
+    sg = cov @ gain.mT  # (A, n, Du)
+    c = apply_map(gain, sb)  # (A, Du)
+    qq = gain @ sg
+    outer = q_mean[:, :, None] * c[:, None, :]
+    pq_cov = (
+        (p_mean**2 + p_var)[:, None, None] * qq + p_mean[:, None, None] * (outer + outer.mT)
+        + p_var[:, None, None] * q_mean[:, :, None] * q_mean[:, None, :]
+        + c[:, :, None] * c[:, None, :]
+    )  # fmt: skip
+    cross = sb[:, :, None] * q_mean[:, None, :] + p_mean[:, None, None] * sg
+    return p_mean[:, None] * q_mean + c, pq_cov, cross
+
+
 def _at(value: Tensor, t: int, rank: int = 1) -> Tensor:
     """Step ``t``'s entry of a vector (``rank`` 1) or matrix (2) that holds for every step,
     or is given per step (one more leading dimension, ``H``) or per loop and step (``K, H``)."""
     return value.select(-rank - 1, t) if value.ndim > rank else value
+
+
+@dataclass(frozen=True)
+class ScheduledGains:
+    """The part of a command whose gains scale with a scheduling variable
+    ``sigma_t = w . y_t + w_0`` (a measured speed, normalized): ``sigma_t (G_c c_{t-1} + G_y
+    y_t + g_t)``, added to :class:`LinearFeedback`'s linear command before the clip. The
+    command is then no longer linear in the state; its mean, covariance and covariance with
+    the state are exact (:func:`bilinear_moments`), and the loop carries it, from the clip
+    on, as a Gaussian with those moments."""
+
+    weight: Tensor
+    """``w``, ``(Dy,)``."""
+    bias: Tensor
+    """``w_0``, a scalar tensor."""
+    memory_gain: Tensor
+    """``G_c``, ``(Du, M)``."""
+    output_gain: Tensor
+    """``G_y``, shaped as :attr:`LinearFeedback.output_gain`."""
+    offset: Tensor
+    """``g_t``, shaped as :attr:`LinearFeedback.offset`."""
 
 
 @dataclass(frozen=True)
@@ -102,6 +175,8 @@ class LinearFeedback:
     """``a_t``: ``(M,)``, ``(H, M)`` or ``(K, H, M)``."""
     limit: Tensor | None = None
     """Command limits ``(Du,)``; ``None``: unclipped."""
+    scheduled: ScheduledGains | None = None
+    """Gains that scale with a scheduling variable, or ``None``: a linear feedback."""
 
     @classmethod
     def static(cls, gain: Tensor, offset: Tensor) -> LinearFeedback:
@@ -129,7 +204,8 @@ class LinearFeedback:
     @property
     def varies(self) -> bool:
         """Whether the gains on the measurement change with the step."""
-        return self.output_gain.ndim > 2 or self.memory_input.ndim > 2
+        scheduled = self.scheduled is not None and self.scheduled.output_gain.ndim > 2
+        return self.output_gain.ndim > 2 or self.memory_input.ndim > 2 or scheduled
 
 
 @dataclass(frozen=True)
@@ -250,14 +326,21 @@ def closed_loop(
     commands = (list(range(nj, nj + du)) + list(range(ny, ny + nu)))[:nu]
     shift = _selection(list(range(nj + du, size)) + list(range(ny - dy)) + commands, size, dtype)
 
-    def maps(t: int) -> tuple[Tensor, Tensor]:
-        """The command's map ``(Du, nj)`` out of ``J`` and the next state's ``(n, size)``
-        out of ``(J, u_t, x_{t+1})`` at step ``t`` (per loop when the gains vary)."""
+    scheduled = feedback.scheduled
+
+    def maps(t: int) -> tuple[Tensor, Tensor, Tensor | None]:
+        """The command's map ``(Du, nj)`` out of ``J``, the next state's ``(n, size)`` out
+        of ``(J, u_t, x_{t+1})`` and the scheduled gains' map ``(Du, nj)`` at step ``t``
+        (per loop when the gains vary)."""
         output_gain, memory_input = feedback.output_gains(t)
         pre = feedback.memory_gain @ memory + output_gain @ y_map
         memory_map = feedback.memory_transition @ memory + memory_input @ y_map
         memory_map = torch.nn.functional.pad(memory_map, (0, du + dy))
-        return pre, torch.cat([shift.expand(*memory_map.shape[:-2], -1, -1), memory_map], -2)
+        to_next = torch.cat([shift.expand(*memory_map.shape[:-2], -1, -1), memory_map], -2)
+        if scheduled is None:
+            return pre, to_next, None
+        gain = scheduled.memory_gain @ memory + _at(scheduled.output_gain, t, 2) @ y_map
+        return pre, to_next, gain
 
     fixed_maps = None if feedback.varies else maps(0)
     report = _selection(list(range(nj + du, size)) + list(range(nj, nj + du)), size, dtype)
@@ -268,9 +351,10 @@ def closed_loop(
         """Step ``t`` of the loops ``rows`` from their state ``(A, n)``, ``(A, n, n)``."""
         a = int(rows.shape[0])
         f_t, a_t = (v.expand(loops, -1)[rows] for v in feedback.offsets(t))
-        pre_map, to_next = fixed_maps or maps(t)
-        if pre_map.ndim == 3:  # per loop
-            pre_map, to_next = pre_map[rows], to_next[rows]
+        pre_map, to_next, scheduled_map = fixed_maps or maps(t)
+        # per loop: the batch's rows
+        pre_map = pre_map[rows] if pre_map.ndim == 3 else pre_map
+        to_next = to_next[rows] if to_next.ndim == 3 else to_next
         j_mean = torch.cat([mean, mean.new_zeros(a, dy)], -1)
         j_cov = torch.cat(
             [torch.cat([cov, cov.new_zeros(a, n, dy)], -1),
@@ -283,11 +367,24 @@ def closed_loop(
         else:
             pre_mean = apply_map(pre_map, j_mean) + f_t
             pre_cov = pre_map @ j_cov @ pre_map.mT
+            s_cross = None
+            if scheduled is not None and scheduled_map is not None:
+                gain = scheduled_map[rows] if scheduled_map.ndim == 3 else scheduled_map
+                s_mean, s_cov, s_cross = bilinear_moments(
+                    j_mean, j_cov, scheduled.weight @ y_map, scheduled.bias, gain,
+                    _at(scheduled.offset, t).expand(loops, -1)[rows],
+                )  # fmt: skip
+                linear_cross = pre_map @ s_cross  # Cov(linear part, scheduled part)
+                pre_mean = pre_mean + s_mean
+                pre_cov = _symmetric(pre_cov + linear_cross + linear_cross.mT + s_cov)
             jac = torch.eye(du, dtype=dtype).expand(a, du, du)
             u_mean, u_cov = pre_mean, pre_cov
             if feedback.limit is not None:
                 u_mean, u_cov, jac = clip_moments(pre_mean, pre_cov, feedback.limit)
-            su = j_cov @ pre_map.mT @ jac  # Cov(J, u_t)
+            # Cov(J, u_t), built after the clip: built before it, autograd accumulates the
+            # static loop's gradients in another order, and L-BFGS amplifies that rounding
+            pre_cross = j_cov @ pre_map.mT
+            su = (pre_cross if s_cross is None else pre_cross + s_cross) @ jac
         a_mean, a_cov = _joined(j_mean, j_cov, u_mean, u_cov, su)
         r_mean, r_cov = a_mean @ regressor.T, regressor @ a_cov @ regressor.T
         x_mean, x_cov, gain = step(r_mean, _symmetric(r_cov))

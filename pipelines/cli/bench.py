@@ -202,7 +202,7 @@ def bench_pilco_pid_command(
         str,
         typer.Option(
             help="cartpole-lag, cartpole-latent, inverted-pendulum, double-integrator, or "
-            "racecar (tracking its track; pilco-pid only so far)."
+            "racecar (tracking its track)."
         ),
     ] = ("cartpole-lag"),
     seeds: Annotated[str, typer.Option(help="A count N (seeds 1..N) or a list '1,2,3'.")] = "5",
@@ -215,21 +215,34 @@ def bench_pilco_pid_command(
     json_path: Annotated[Path, typer.Option("--json", help="Output JSON file.")] = Path(
         "bench/pilco-pid.json"
     ),
+    controller: Annotated[
+        str,
+        typer.Option(
+            help="racecar only, comma-separated: pid (static gains) and/or scheduled-pid "
+            "(gains affine in the measured speed)."
+        ),
+    ] = "pid",
     runner: RunnerOption = "sequential",
     workers: WorkersOption = 2,
     store: StoreOption = DEFAULT_STORE,
     resume: ResumeOption = False,
 ) -> None:
     """PILCO-PID and Bayesian optimization from zero gains per seed: rollouts and interaction
-    time to success, final cost and gains; JSON, figures, MLflow runs. On racecar: PILCO-PID
-    learning to follow the track, and a 3-lap test of each seed's best controller."""
+    time to success, final cost and gains; JSON, figures, MLflow runs. On racecar: learning
+    to follow the track (BO with PILCO-PID's interaction time), and a 3-lap test of each
+    run's best controller."""
     method_list = split_list(methods)
     if unknown := [m for m in method_list if m not in ("pilco-pid", "bayes-opt")]:
         raise typer.BadParameter(f"unknown methods {unknown} (known: pilco-pid, bayes-opt)")
+    controllers = split_list(controller)
+    if unknown := [c for c in controllers if c not in ("pid", "scheduled-pid")]:
+        raise typer.BadParameter(f"unknown controllers {unknown} (known: pid, scheduled-pid)")
+    if plant != "racecar" and controllers != ["pid"]:
+        raise typer.BadParameter("a scheduled PID is built for racecar only")
     if plant == "racecar":
-        if method_list != ["pilco-pid"]:
+        if "pilco-pid" not in method_list:
             raise typer.BadParameter(
-                "on racecar only pilco-pid is built so far: pass --methods pilco-pid"
+                "on racecar bayes-opt gets PILCO-PID's interaction time: add pilco-pid"
             )
         check_runner(runner)
         check_tracking()
@@ -239,15 +252,19 @@ def bench_pilco_pid_command(
         try:
             tracked = run_racecar(
                 parse_seeds(seeds), str(json_path), iterations, runner=runner,  # type: ignore[arg-type]
-                workers=workers, resume=resume,
+                workers=workers, resume=resume, methods=tuple(method_list),
+                controllers=tuple(controllers),
             )  # fmt: skip
         except DataError as error:
             fail(error)
         for entry in tracked["summary"]:
+            rms = entry["lateral_rms_mean"]
             console.print(
-                f"racecar {entry['method']}: {entry['successes']}/{entry['seeds']} seeds drove "
-                f"3 laps without leaving the track; interaction s "
-                f"{entry['interaction_seconds_mean']:.1f} ({entry['interaction_seconds_std']:.1f})",
+                f"racecar {entry['method']} ({entry['controller']}): {entry['successes']}/"
+                f"{entry['seeds']} seeds drove 3 laps without leaving the track"
+                + (f", lateral RMS {rms:.2f} m" if rms is not None else "")
+                + f"; interaction s {entry['interaction_seconds_mean']:.1f} "
+                f"({entry['interaction_seconds_std']:.1f})",
                 highlight=False, soft_wrap=True,
             )  # fmt: skip
         console.print(f"wrote {json_path} and its figures; runs in MLflow", highlight=False)

@@ -1,8 +1,8 @@
-"""The race-car tracking benchmark: PILCO-PID from zero gains per seed on ``racecar``
-(thesis Sec. 4.3.2); each seed's best controller (by drive cost) driven in the 3-lap test on
-a fresh car, rows, figures (thesis Figs. 14, 18 and 20) and MLflow runs.
-
-Not yet here (issue 23): the Bayesian-optimization baseline and the gain-scheduled PID.
+"""The race-car tracking benchmark (thesis Sec. 4.3.2): per seed and controller (static or
+speed-scheduled PID), PILCO-PID from zero gains and, with the same interaction time,
+Bayesian optimization of the same gains; each run's best controller (by drive cost) driven
+in the 3-lap test on a fresh car; rows, figures (thesis Figs. 14, 18 and 20) and MLflow
+runs.
 """
 
 from __future__ import annotations
@@ -21,17 +21,23 @@ from prefect.cache_policies import NO_CACHE
 from prefect.futures import PrefectFuture
 from prefect.task_runners import ThreadPoolTaskRunner
 
-from pipelines.flows.bench_pilco_pid import cost_figure, summarize
 from pipelines.flows.benchmark import publish, run_jobs
 from pipelines.flows.partial import resumable_run
 from pipelines.flows.runners import Runner, task_runner
 from pipelines.tracking.liveness import mark_stale_runs, tracked_run
 from pipelines.tracking.store import git_commit, use_tracking_store
-from policies.pilco_pid_tracking import TrackingConfig, lap_test, run_tracking
+from policies.pilco_pid_tracking import (
+    TrackingConfig,
+    lap_test,
+    run_tracking,
+    tune_tracking_by_bayesian_optimization,
+)
 from policies.plants.race_track import RaceTrack
 from policies.plants.racecar import RaceCar
 from sysid.reproducible import one_torch_thread
 
+METHODS = ("pilco-pid", "bayes-opt")
+CONTROLLERS = ("pid", "scheduled-pid")
 LAP_TEST_SEED = 1000
 """The lap test's car is seeded ``LAP_TEST_SEED + seed``: its start offset and sensor noise
 are not those of any training drive."""
@@ -39,9 +45,11 @@ are not those of any training drive."""
 
 @dataclass(frozen=True)
 class TrackingRow:
-    """One seed: the learning run and the lap test of its best controller."""
+    """One seed of one method and controller: the learning run and the lap test of its best
+    controller."""
 
     method: str
+    controller: str
     seed: int
     iterations: int
     rollouts: int
@@ -59,46 +67,108 @@ class TrackingRow:
     """The best iteration's drive cost."""
     final_gains: list[float]
     seconds: float
+    budget_seconds: float | None = None
+    """Bayesian optimization: the interaction time it was given (PILCO-PID's)."""
 
 
-def _config(seed: int, iterations: int, overrides: dict[str, Any]) -> TrackingConfig:
-    return dataclasses.replace(TrackingConfig(seed=seed), max_iterations=iterations, **overrides)
+def _config(
+    seed: int, controller: str, iterations: int, overrides: dict[str, Any]
+) -> TrackingConfig:
+    return dataclasses.replace(
+        TrackingConfig(seed=seed), max_iterations=iterations,
+        scheduled=controller == "scheduled-pid", **overrides,
+    )  # fmt: skip
 
 
-@task(task_run_name="pilco-pid-racecar-seed{seed}", cache_policy=NO_CACHE)
-def track_job(seed: int, iterations: int, overrides: dict[str, Any]) -> dict[str, Any]:
-    """PILCO-PID on one seed, on one torch thread (one job per core keeps runs fair)."""
+@task(task_run_name="racecar-{method}-{controller}-seed{seed}", cache_policy=NO_CACHE)
+def track_job(
+    method: str, controller: str, seed: int, iterations: int, overrides: dict[str, Any],
+    budget_seconds: float | None = None,
+) -> dict[str, Any]:  # fmt: skip
+    """One learning run on one torch thread (one job per core keeps runs fair): PILCO-PID
+    for ``iterations``, or Bayesian optimization for ``budget_seconds`` on the car."""
     start = time.perf_counter()
-    config = _config(seed, iterations, overrides)
+    config = _config(seed, controller, iterations, overrides)
     with one_torch_thread():
-        result = run_tracking(RaceCar(seed), config)
-    best = result.best
-    k = result.iterations.index(best)
+        if method == "pilco-pid":
+            result = run_tracking(RaceCar(seed), config)
+            thetas = [it.theta for it in result.iterations]
+            costs = [it.experienced_cost for it in result.iterations]
+            rollouts, interaction = len(result.rollouts), result.interaction_seconds
+            curve = [
+                {"iteration": i, "predicted_cost": it.predicted_cost,
+                 "experienced_cost": it.experienced_cost, "drive_lateral_rms": it.lateral_rms}
+                for i, it in enumerate(result.iterations)
+            ]  # fmt: skip
+        elif method == "bayes-opt" and budget_seconds is not None:
+            bo = tune_tracking_by_bayesian_optimization(RaceCar(seed), config, budget_seconds)
+            thetas = [e.theta for e in bo.evaluations]
+            costs = [e.cost for e in bo.evaluations]
+            rollouts, interaction = len(bo.evaluations), bo.interaction_seconds
+            curve = [{"iteration": i, "experienced_cost": c} for i, c in enumerate(costs)]
+        else:
+            raise ValueError(f"unknown method '{method}' or no budget (known: {METHODS})")
+    k = int(np.argmin(costs))
     # the best controller's lap test, and the driven paths of the first, a middle and the
     # final iteration (Fig. 20): each iteration driven once
-    picks = sorted({0, len(result.iterations) // 2, len(result.iterations) - 1})
-    laps = {
-        p: lap_test(np.array(result.iterations[p].theta), config, LAP_TEST_SEED + seed)
-        for p in {*picks, k}
-    }
+    picks = sorted({0, len(thetas) // 2, len(thetas) - 1})
+    laps = {p: lap_test(np.array(thetas[p]), config, LAP_TEST_SEED + seed) for p in {*picks, k}}
     test = laps[k][0]
     paths = {str(p): laps[p][1].y[:, :2].tolist() for p in picks}
     row = TrackingRow(
-        method="pilco-pid", seed=seed, iterations=len(result.iterations),
-        rollouts=len(result.rollouts), interaction_seconds=result.interaction_seconds,
-        best_iteration=k, success=test.completed == 3 and test.seconds_off_track == 0.0,
-        laps=test.laps, laps_completed=test.completed, lateral_rms=test.lateral_rms,
+        method=method, controller=controller, seed=seed, iterations=len(thetas),
+        rollouts=rollouts, interaction_seconds=interaction, best_iteration=k,
+        success=test.completed == 3 and test.seconds_off_track == 0.0, laps=test.laps,
+        laps_completed=test.completed, lateral_rms=test.lateral_rms,
         lateral_max=test.lateral_max, seconds_off_track=test.seconds_off_track,
-        lap_time=test.lap_time, final_cost=best.experienced_cost, final_gains=best.theta,
-        seconds=time.perf_counter() - start,
+        lap_time=test.lap_time, final_cost=costs[k], final_gains=thetas[k],
+        seconds=time.perf_counter() - start, budget_seconds=budget_seconds,
     )  # fmt: skip
-    curve = [
-        {"iteration": i, "predicted_cost": it.predicted_cost,
-         "experienced_cost": it.experienced_cost, "drive_lateral_rms": it.lateral_rms}
-        for i, it in enumerate(result.iterations)
-    ]  # fmt: skip
     params = {f.name: str(getattr(config, f.name)) for f in dataclasses.fields(config)}
     return {"row": asdict(row), "curve": curve, "paths": paths, "config": params}
+
+
+def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per method and controller over its seeds: successes (3 laps on the track), mean and
+    std of the interaction seconds, and of the lateral RMS and lap time of the successful
+    lap tests."""
+    out = []
+    for method, controller in dict.fromkeys((r["method"], r["controller"]) for r in rows):
+        group = [r for r in rows if (r["method"], r["controller"]) == (method, controller)]
+        passed = [r for r in group if r["success"]]
+        entry: dict[str, Any] = {
+            "method": method, "controller": controller, "seeds": len(group),
+            "successes": len(passed),
+        }  # fmt: skip
+        for key, among in (("interaction_seconds", group), ("lateral_rms", passed),
+                           ("lap_time", passed)):  # fmt: skip
+            values = np.array([r[key] for r in among], dtype=float)
+            entry[f"{key}_mean"] = float(values.mean()) if len(values) else None
+            entry[f"{key}_std"] = float(values.std()) if len(values) else None
+        out.append(entry)
+    return out
+
+
+def cost_figure(jobs: list[dict[str, Any]]) -> go.Figure:
+    """Drive cost per iteration (Bayesian optimization: per evaluation), per method,
+    controller and seed; PILCO-PID's predicted cost dashed (thesis Fig. 14)."""
+    figure = go.Figure()
+    for job in jobs:
+        row, curve = job["row"], job["curve"]
+        name = f"{row['method']} ({row['controller']}) seed {row['seed']}"
+        k = [c["iteration"] for c in curve]
+        figure.add_trace(go.Scatter(x=k, y=[c["experienced_cost"] for c in curve],
+                                    name=f"{name} driven"))  # fmt: skip
+        if row["method"] == "pilco-pid":
+            predicted = [c["predicted_cost"] for c in curve]
+            figure.add_trace(go.Scatter(x=k, y=predicted, name=f"{name} predicted",
+                                        line={"dash": "dash"}))  # fmt: skip
+    figure.update_layout(
+        title="racecar: cost per step of each iteration's drive, and PILCO-PID's prediction",
+        xaxis_title="iteration (Bayesian optimization: evaluation)",
+        yaxis_title="cost per step", template="plotly_white",
+    )  # fmt: skip
+    return figure
 
 
 def track_figure(track: RaceTrack, job: dict[str, Any] | None) -> go.Figure:
@@ -114,10 +184,11 @@ def track_figure(track: RaceTrack, job: dict[str, Any] | None) -> go.Figure:
         x=track.x, y=track.y, mode="markers", name="target speed (m/s)",
         marker={"color": track.speed, "colorscale": "Viridis", "size": 4, "showscale": True},
     ))  # fmt: skip
+    label = "" if job is None else f"{job['row']['method']} ({job['row']['controller']}), "
     for iteration, path in (job or {}).get("paths", {}).items():
         xy = np.array(path)
         figure.add_trace(go.Scatter(x=xy[:, 0], y=xy[:, 1], mode="lines",
-                                    name=f"iteration {iteration}: 3-lap test"))  # fmt: skip
+                                    name=f"{label}iteration {iteration}: 3-lap test"))  # fmt: skip
     figure.update_layout(
         title="racecar: the track, its target speed and the driven laps",
         xaxis_title="x (m)", yaxis_title="y (m)", template="plotly_white",
@@ -140,8 +211,10 @@ def _record_job(experiment: str, parent_run_id: str, job: dict[str, Any]) -> str
 
     row = job["row"]
     with tracked_run(
-        experiment_id=experiment, run_name=f"racecar-pilco-pid-seed{row['seed']}", nested=True,
-        parent_run_id=parent_run_id, tags={"plant": "racecar", "method": row["method"]},
+        experiment_id=experiment,
+        run_name=f"racecar-{row['method']}-{row['controller']}-seed{row['seed']}", nested=True,
+        parent_run_id=parent_run_id,
+        tags={"plant": "racecar", "method": row["method"], "controller": row["controller"]},
     ) as child:  # fmt: skip
         mlflow.log_params(job["config"])
         for c in job["curve"]:
@@ -158,36 +231,56 @@ def _record_job(experiment: str, parent_run_id: str, job: dict[str, Any]) -> str
 def bench_racecar(
     seeds: list[int], out_json: str, iterations: int = 30,
     overrides: dict[str, Any] | None = None, resume: bool = False,
+    methods: tuple[str, ...] = ("pilco-pid",), controllers: tuple[str, ...] = ("pid",),
 ) -> dict[str, Any]:  # fmt: skip
-    """Every seed, ``out_json`` and ``<stem>-figures/``, MLflow runs; each finished seed kept
-    in ``<stem>.partial.jsonl`` for ``resume``. ``overrides``: :class:`TrackingConfig`
-    fields (a test's small budget)."""
+    """Every method, controller and seed; ``out_json`` and ``<stem>-figures/``, MLflow runs;
+    each finished run kept in ``<stem>.partial.jsonl`` for ``resume``. Bayesian
+    optimization runs only beside PILCO-PID, with the interaction time of PILCO-PID's run of
+    the same seed and controller. ``overrides``: :class:`TrackingConfig` fields (a test's
+    small budget)."""
     import mlflow
 
+    if unknown := [m for m in methods if m not in METHODS]:
+        raise ValueError(f"unknown methods {unknown} (known: {', '.join(METHODS)})")
+    if unknown := [c for c in controllers if c not in CONTROLLERS]:
+        raise ValueError(f"unknown controllers {unknown} (known: {', '.join(CONTROLLERS)})")
+    if "bayes-opt" in methods and "pilco-pid" not in methods:
+        raise ValueError("bayes-opt gets PILCO-PID's interaction time: run it beside pilco-pid")
     out = Path(out_json)
     extra = overrides or {}
-    config = {"plant": "racecar", "seeds": seeds, "methods": ["pilco-pid"]}
+    config = {"plant": "racecar", "seeds": seeds, "methods": list(methods),
+              "controllers": list(controllers)}  # fmt: skip
     experiment = use_tracking_store()
     mark_stale_runs()
-    keys = [("pilco-pid", seed) for seed in seeds]
+    # every PILCO-PID job first: Bayesian optimization waits for its seed's budget
+    keys = [(m, c, seed) for m in methods for c in controllers for seed in seeds]
     with resumable_run(
-        out, config | {"max_iterations": iterations, "overrides": extra}, ("method", "seed"),
-        resume=resume, experiment_id=experiment, run_name=f"bench-racecar-{out.stem}",
+        out, config | {"max_iterations": iterations, "overrides": extra},
+        ("method", "controller", "seed"), resume=resume, experiment_id=experiment,
+        run_name=f"bench-racecar-{out.stem}",
     ) as bench:  # fmt: skip
         mlflow.log_params({"plant": "racecar", "seeds": json.dumps(seeds),
                            "git_commit": git_commit()})  # fmt: skip
 
         def submit(
-            key: tuple[str, int], done: dict[tuple[str, int], dict[str, Any]], _: str
-        ) -> PrefectFuture[dict[str, Any]]:
-            return track_job.submit(key[1], iterations, extra)
+            key: tuple[str, str, int], done: dict[tuple[str, str, int], dict[str, Any]], _: str
+        ) -> PrefectFuture[dict[str, Any]] | None:
+            method, controller, seed = key
+            if method == "pilco-pid":
+                return track_job.submit(method, controller, seed, iterations, extra)
+            pilco = done.get(("pilco-pid", controller, seed))
+            if pilco is None:
+                return None
+            budget = float(pilco["row"]["interaction_seconds"])
+            return track_job.submit(method, controller, seed, iterations, extra, budget)
 
-        def record(_: tuple[str, int], job: dict[str, Any]) -> dict[str, Any]:
+        def record(_: tuple[str, str, int], job: dict[str, Any]) -> dict[str, Any]:
             return job | {"run_id": _record_job(experiment, bench.parent.info.run_id, job)}
 
         records = run_jobs(
             bench, keys, submit, record,
-            describe=lambda key: f"racecar / seed {key[1]}", outcome=_job_line,
+            describe=lambda key: f"racecar / {key[0]} / {key[1]} / seed {key[2]}",
+            outcome=_job_line,
         )  # fmt: skip
         rows = [r["row"] | {"run_id": r["run_id"]} for r in records]
         result = {"rows": rows, "summary": summarize(rows),
@@ -203,8 +296,11 @@ def bench_racecar(
 def run_benchmark(
     seeds: list[int], out_json: str, iterations: int = 30, *, runner: Runner = "sequential",
     workers: int = 2, resume: bool = False, overrides: dict[str, Any] | None = None,
+    methods: tuple[str, ...] = ("pilco-pid",), controllers: tuple[str, ...] = ("pid",),
 ) -> dict[str, Any]:  # fmt: skip
     """:func:`bench_racecar` on the chosen task runner."""
     configured = bench_racecar.with_options(task_runner=task_runner(runner, workers))
-    result: dict[str, Any] = configured(seeds, out_json, iterations, overrides, resume)
+    result: dict[str, Any] = configured(
+        seeds, out_json, iterations, overrides, resume, methods, controllers
+    )
     return result

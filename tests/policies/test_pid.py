@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from policies.pid import PIDController, PIDStructure, cartpole_structure, pid_feedback
+from policies.pid import (
+    GainSchedule,
+    PIDController,
+    PIDStructure,
+    cartpole_structure,
+    pid_feedback,
+)
 
 DT = 0.04
 
@@ -79,6 +85,40 @@ def test_errors_in_a_moving_frame_follow_the_direct_pid_step_by_step() -> None:
                                error_map=lambda t: maps[round(t / DT)])  # fmt: skip
     applied = [controller(t * DT, y[t])[0] for t in range(50)]
     np.testing.assert_allclose(applied, expected, rtol=1e-12, atol=1e-12)
+
+
+def test_scheduled_gains_are_affine_in_the_scheduling_output() -> None:
+    """``K(y) = K(theta_0) + sigma(y) K(theta_1)``: the plant's controller gives the direct
+    PID of each half's gains combined per step, and the feedback's scheduled part holds the
+    slope's linear law and ``sigma``'s map."""
+    rng = np.random.default_rng(2)
+    structure = cartpole_structure()
+    base, slope = rng.standard_normal(5), rng.standard_normal(5)
+    y = rng.standard_normal((50, 3))
+    goal = rng.standard_normal((50, 2))
+    schedule = GainSchedule(output=1, reference=0.5, scale=2.0)
+    sigma = (y[:, 1] - 0.5) / 2.0
+    errors = goal - y[:, [2, 0]]
+    expected = direct_pid(base, errors) + sigma * direct_pid(slope, errors)
+    theta = np.concatenate([base, slope])
+    controller = PIDController(structure, theta, DT, (2, 0), goal=lambda t: goal[round(t / DT)],
+                               schedule=schedule)  # fmt: skip
+    applied = [controller(t * DT, y[t])[0] for t in range(50)]
+    np.testing.assert_allclose(applied, expected, rtol=1e-12, atol=1e-12)
+
+    fb = pid_feedback(structure, torch.as_tensor(theta), (2, 0), 3, DT, torch.as_tensor(goal),
+                      None, schedule=schedule)  # fmt: skip
+    alone = pid_feedback(structure, torch.as_tensor(slope), (2, 0), 3, DT,
+                         torch.as_tensor(goal), None)  # fmt: skip
+    assert fb.scheduled is not None
+    torch.testing.assert_close(fb.scheduled.output_gain, alone.output_gain)
+    torch.testing.assert_close(fb.scheduled.memory_gain, alone.memory_gain)
+    y_t = torch.as_tensor(y[7])
+    assert float(fb.scheduled.weight @ y_t + fb.scheduled.bias) == pytest.approx(sigma[7])
+    with pytest.raises(ValueError, match="2 x 5"):
+        PIDController(structure, base, DT, (2, 0), schedule=schedule)
+    with pytest.raises(ValueError, match="positive"):
+        GainSchedule(1, 0.0, 0.0)
 
 
 def test_structures_refuse_wrong_shapes() -> None:

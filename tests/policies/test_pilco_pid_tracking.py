@@ -15,6 +15,7 @@ from policies.pilco_pid_tracking import (
     follow,
     lap_test,
     run_tracking,
+    tune_tracking_by_bayesian_optimization,
 )
 from policies.plants.racecar import RaceCar
 
@@ -70,3 +71,33 @@ def test_the_loop_records_each_iteration_and_its_data() -> None:
         assert 0.0 <= iteration.experienced_cost <= 1.0 and iteration.rollout.seconds <= 2.0
     assert result.best.experienced_cost == min(i.experienced_cost for i in result.iterations)
     assert math.isclose(result.interaction_seconds, sum(r.seconds for r in result.rollouts))
+
+
+def test_the_scheduled_loop_learns_twice_the_gains_from_zero() -> None:
+    """The speed-scheduled PID: 18 parameters from zero, the first 9 the gains at the
+    schedule's reference speed; two tiny iterations for the bookkeeping."""
+    config = dataclasses.replace(
+        TrackingConfig(seed=3, scheduled=True), pairs=2, horizon_seconds=1.0,
+        drive_seconds=2.0, random_rollouts=2, max_iterations=2, num_inducing=20, gp_steps=5,
+        policy_steps=2,
+    )  # fmt: skip
+    schedule = config.schedule(RaceCar(3).track)
+    assert schedule is not None and schedule.output == 3
+    assert 3.0 < schedule.reference - schedule.scale < schedule.reference + schedule.scale <= 5.0
+    result = run_tracking(RaceCar(3), config)
+    for iteration in result.iterations:
+        assert len(iteration.theta) == 18 and np.isfinite(iteration.theta).all()
+        assert 0.0 <= iteration.predicted_cost <= 1.0
+    test, _ = lap_test(np.array(result.best.theta), config, seed=4)
+    assert 0.0 <= test.laps <= 3.0
+
+
+def test_bayesian_optimization_spends_the_interaction_time_it_is_given() -> None:
+    """The baseline drives candidates until its drives have used the budget (one drive may
+    end it past it), never stopping on a drive's success: the lap test judges."""
+    config = dataclasses.replace(TrackingConfig(seed=2), drive_seconds=2.0, random_rollouts=3)
+    bo = tune_tracking_by_bayesian_optimization(RaceCar(2), config, seconds=9.0)
+    seconds = [e.rollout.seconds for e in bo.evaluations]
+    assert sum(seconds) >= 9.0 and sum(seconds[:-1]) < 9.0
+    assert len(bo.evaluations) >= 5  # past the 3 Sobol points: the GP's candidates
+    assert all(len(e.theta) == 9 and 0.0 <= e.cost <= 1.0 for e in bo.evaluations)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from policies.pid import cartpole_structure
+from policies.pid import GainSchedule, cartpole_structure
 from policies.propagation import ClosedLoopSetup, predict
 from sysid.gp import SparseGP
 from sysid.narx import GPNARX, gp_step
@@ -233,10 +233,12 @@ def cartpole_model() -> tuple[ClosedLoopSetup, tuple[torch.Tensor, ...], GPNARX]
 def _monte_carlo(
     setup: ClosedLoopSetup, model: GPNARX, theta: torch.Tensor, start: tuple[torch.Tensor, ...],
     goal: torch.Tensor, samples: int, seed: int, error_map: torch.Tensor | None = None,
+    schedule: GainSchedule | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
     """The loop the plant runs, on the learned model: one start draw ``y_0`` seen by every
     lag, the PID of eq. 32 with ``e_{-1} = e_0`` (errors ``g_t - P_t y_t`` with an
-    ``error_map`` ``(H, De, Dy)``), the plant's clip, and each step's
+    ``error_map`` ``(H, De, Dy)``; with a ``schedule`` each draw's gains
+    ``K_0 + sigma(y_t) K_1``), the plant's clip, and each step's
     ``y_t + W r + b + f(r)`` with ``f(r)`` drawn from the GP's predictive, plus sensor noise.
 
     Returns:
@@ -249,7 +251,9 @@ def _monte_carlo(
     y0 = y_window[0] + var.sqrt() * torch.randn(samples, dy, generator=g, dtype=F64)
     ys = [y0] * ly  # newest last
     us = [u_window[k].expand(samples, -1) for k in reversed(range(u_window.shape[0]))]
-    gains = setup.structure.gain_matrix(theta)
+    count = setup.structure.num_parameters
+    gains = setup.structure.gain_matrix(theta[:count])
+    slope = None if schedule is None else setup.structure.gain_matrix(theta[count:])
     linear, bias = model.output_map()
     assert linear is not None and bias is not None
 
@@ -263,7 +267,11 @@ def _monte_carlo(
         integral = integral + setup.dt * error
         pid = torch.cat([error, integral, (error - previous) / setup.dt], 1)
         previous = error
-        u = torch.minimum(torch.maximum(pid @ gains.T, -setup.limit), setup.limit)
+        u = pid @ gains.T
+        if schedule is not None and slope is not None:
+            sigma = (ys[-1][:, schedule.output] - schedule.reference) / schedule.scale
+            u = u + sigma[:, None] * (pid @ slope.T)
+        u = torch.minimum(torch.maximum(u, -setup.limit), setup.limit)
         commands.append(u)
         us.append(u)
         r = torch.cat(ys[::-1][:ly] + us[::-1][: setup.history_u], 1)
@@ -403,4 +411,83 @@ def test_errors_in_a_turning_frame_follow_monte_carlo(cartpole_model) -> None:  
         return True
 
     assert agrees(predict(setup, GAINS, start[0], start[1], goal, start[2], error_map=frame))
+    assert not agrees(predict(setup, GAINS, start[0], start[1], goal, start[2]))
+
+
+# --- gain-scheduled PID (eq. 57): gains affine in the measured pole angle ---
+
+
+def _scheduled(setup: ClosedLoopSetup, start: tuple[torch.Tensor, ...]) -> ClosedLoopSetup:
+    """Gains that scale with the pole angle, ``sigma`` one start standard deviation per unit
+    (at the start ``sigma ~ N(0.17, 1)``: the command is far from Gaussian)."""
+    spread = float(start[2][1].sqrt())
+    return dataclasses.replace(setup, schedule=GainSchedule(1, 0.0, spread))
+
+
+def test_a_schedule_without_slope_is_the_static_pid(cartpole_model) -> None:  # type: ignore[no-untyped-def]
+    setup, start, _ = cartpole_model
+    goal = torch.zeros(10, 2, dtype=F64)
+    static = predict(setup, GAINS, start[0], start[1], goal, start[2])
+    flat = torch.cat([GAINS, torch.zeros_like(GAINS)])
+    scheduled = predict(_scheduled(setup, start), flat, start[0], start[1], goal, start[2])
+    for field in ("y_mean", "y_var", "u_mean", "u_var", "cost"):
+        torch.testing.assert_close(getattr(scheduled, field), getattr(static, field),
+                                   rtol=1e-12, atol=1e-15)  # fmt: skip
+    with pytest.raises(ValueError, match="scheduled gains"):
+        predict(_scheduled(setup, start), GAINS, start[0], start[1], goal, start[2])
+
+
+def test_a_scheduled_first_command_is_exact(cartpole_model) -> None:  # type: ignore[no-untyped-def]
+    """The first command ``(K_0 + sigma K_1) z`` is a quadratic form of the Gaussian start:
+    its mean and variance are exact (Isserlis), and agree with 200,000 draws to their
+    sampling error, with a slope of half the gains that widens the command's sd by a third.
+    Without the plant's clip: the product's tails are heavier than a Gaussian's,
+    so at 3 m/s^2 0.5 % of the draws clip where the Gaussian of these moments would clip
+    1e-5, and the clipped variance is 5 % below the prediction (measured)."""
+    setup, start, model = cartpole_model
+    scheduled = dataclasses.replace(_scheduled(setup, start),
+                                    limit=torch.tensor([1e6], dtype=F64))  # fmt: skip
+    goal = torch.zeros(1, 2, dtype=F64)
+    theta = torch.cat([GAINS, 0.5 * GAINS])
+    out = predict(scheduled, theta, start[0], start[1], goal, start[2])
+    _, u = _monte_carlo(scheduled, model, theta, start, goal, 200_000, seed=5,
+                        schedule=scheduled.schedule)  # fmt: skip
+    se_mean, se_var = _standard_errors(u[:, 0])
+    assert torch.all((u[:, 0].mean(0) - out.u_mean[0]).abs() < 4 * se_mean)
+    assert torch.all((u[:, 0].var(0) - out.u_var[0]).abs() < 4 * se_var)
+    static = predict(setup, GAINS, start[0], start[1], goal, start[2])
+    assert float(out.u_var[0, 0]) > 1.2 * float(static.u_var[0, 0])
+
+
+def test_a_scheduled_loop_follows_monte_carlo_over_ten_steps(cartpole_model) -> None:  # type: ignore[no-untyped-def]
+    """After the first command the loop carries it as a Gaussian with its exact moments (the
+    one approximation the schedule adds). Gains ``K_0 + sigma K_0 / 2`` with ``sigma`` near
+    1 (the angle 10 start sd above the reference, 10 sd per unit, as a race car's speed sits
+    in its schedule's range): over 10 steps the predicted means are within 0.2 sd of Monte
+    Carlo and the sd within 35 % (measured: 0.13 and 28 %; the static PID with the mean
+    gains ``1.5 K_0``, whose loop moment matching predicts less well than ``K_0``'s: 0.37 and
+    37 %). A schedule whose variable is itself spread widely (``sigma ~ N(0.17, 1)`` on the
+    controlled angle) makes the command's tails heavy and the fit poor (measured: sd 1.7
+    times the predicted at step 10); the static ``K_0``'s prediction fails here by far."""
+    setup, start, model = cartpole_model
+    spread = float(start[2][1].sqrt())
+    scheduled = dataclasses.replace(
+        setup, schedule=GainSchedule(1, -10 * spread, 10 * spread)
+    )  # fmt: skip
+    goal = torch.zeros(10, 2, dtype=F64)
+    theta = torch.cat([GAINS, 0.5 * GAINS])
+    y, u = _monte_carlo(scheduled, model, theta, start, goal, 50_000, seed=6,
+                        schedule=scheduled.schedule)  # fmt: skip
+
+    def agrees(out) -> bool:  # type: ignore[no-untyped-def]
+        for sample, mean, var in ((y, out.y_mean, out.y_var), (u, out.u_mean, out.u_var)):
+            sd = var.sqrt()
+            error = (sample.mean(0) - mean).abs()
+            ratio = sample[:, 1:].std(0) / sd[1:]
+            if not (torch.all(error < 0.2 * sd + 4 * sample.std(0) / 50_000**0.5)
+                    and torch.all((ratio - 1).abs() < 0.35)):  # fmt: skip
+                return False
+        return True
+
+    assert agrees(predict(scheduled, theta, start[0], start[1], goal, start[2]))
     assert not agrees(predict(setup, GAINS, start[0], start[1], goal, start[2]))

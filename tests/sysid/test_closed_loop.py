@@ -9,11 +9,38 @@ import numpy as np
 import pytest
 import torch
 
-from sysid.closed_loop import LinearFeedback, clip_moments, closed_loop
+from sysid.closed_loop import LinearFeedback, bilinear_moments, clip_moments, closed_loop
 from sysid.narx import GPNARX
 from tests.gaussians import random_gaussian
 
 F64 = torch.float64
+
+
+def test_bilinear_moments_match_monte_carlo() -> None:
+    """``E[pq]``, ``Cov(pq)`` and ``Cov(w, pq)`` of ``p = b . w + beta``, ``q = G w + g`` for
+    two Gaussians of a batch: exact, so within 4 standard errors of 400,000 draws."""
+    gen = torch.Generator().manual_seed(7)
+    schedule = torch.randn(4, generator=gen, dtype=F64)
+    beta = torch.tensor(0.3, dtype=F64)
+    gain = torch.randn(2, 4, generator=gen, dtype=F64)
+    offset = torch.randn(2, 2, generator=gen, dtype=F64)
+    gaussians = [random_gaussian(seed, 4, 1.0) for seed in (5, 6)]
+    mean, cov = (torch.stack(parts) for parts in zip(*gaussians, strict=True))
+    pq_mean, pq_cov, cross = bilinear_moments(mean, cov, schedule, beta, gain, offset)
+    n = 400_000
+    rng = np.random.default_rng(8)
+    for k in range(2):
+        w = rng.multivariate_normal(mean[k].numpy(), cov[k].numpy(), size=n)
+        pq = (w @ schedule.numpy() + 0.3)[:, None] * (w @ gain.numpy().T + offset[k].numpy())
+        centred, w_centred = pq - pq.mean(0), w - w.mean(0)
+        assert np.all(np.abs(pq.mean(0) - pq_mean[k].numpy()) < 4 * pq.std(0) / np.sqrt(n))
+        # standard errors of the sample (cross-)covariances from their products' spread
+        for sample, moment, left, right in ((np.cov(pq.T), pq_cov[k], centred, centred),
+                                            ((w_centred.T @ centred) / n, cross[k], w_centred,
+                                             centred)):  # fmt: skip
+            products = left[:, :, None] * right[:, None, :]
+            se = products.std(0) / np.sqrt(n)
+            assert np.all(np.abs(sample - moment.numpy()) < 4 * se)
 
 
 @pytest.mark.parametrize(
