@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 
 from policies.bo_pid import BayesOptResult, Evaluation, bayesian_optimization
 from policies.cost import saturating_cost
@@ -31,8 +32,9 @@ from policies.pilco_pid import HeldPlant, fit_dynamics, gain_scale, optimize_gai
 from policies.plants.base import Rollout, run_episode, white_noise_rollouts
 from policies.plants.race_track import RaceTrack, TargetTrajectory
 from policies.plants.racecar import RaceCar
-from policies.propagation import ClosedLoopSetup
+from policies.propagation import ClosedLoopSetup, predict
 from policies.track_following import (
+    TrainingPairs,
     frame_windows,
     racecar_structure,
     speed_schedule,
@@ -212,6 +214,68 @@ def lap_test(
     return test, rollout
 
 
+def tracking_setup(model: GPNARX, car: RaceCar, config: TrackingConfig) -> ClosedLoopSetup:
+    """The propagation's problem: the fitted model, the car's limits, the cost, the gains'
+    structure and schedule."""
+    assert model.posterior is not None
+    return ClosedLoopSetup(
+        step=model.step(), noise=model.posterior.noise, history_y=config.history_y,
+        history_u=config.history_u, structure=config.structure, error_index=ERRORS,
+        dt=car.dt * config.hold, limit=torch.as_tensor(car.command_limit, dtype=F64),
+        error_weight=config.weight[:3, :3], command_weight=config.weight[3:, 3:],
+        schedule=config.schedule(car.track),
+    )  # fmt: skip
+
+
+def draw_pairs(
+    car: RaceCar, config: TrackingConfig, count: int, rng: np.random.Generator
+) -> TrainingPairs:
+    """``count`` training pairs on the car's track (:func:`training_pairs`), at the
+    controller's period, with the sensors' noise."""
+    return training_pairs(
+        car.track, count, rng, seconds=config.horizon_seconds, dt=car.dt * config.hold,
+        sensor_var=car.noise**2 / config.hold, history_y=config.history_y,
+        history_u=config.history_u,
+    )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class PredictedPaths:
+    """One iteration's prediction of a batch of targets (thesis Fig. 19), each in its own
+    frame: ``(K, H)`` arrays."""
+
+    target_x: NDArray[np.float64]
+    target_y: NDArray[np.float64]
+    mean_x: NDArray[np.float64]
+    mean_y: NDArray[np.float64]
+    std_x: NDArray[np.float64]
+    std_y: NDArray[np.float64]
+
+
+def predicted_paths(
+    iteration: TrackingIteration, car: RaceCar, config: TrackingConfig, count: int = 4,
+    seed: int = 0,
+) -> PredictedPaths:  # fmt: skip
+    """The positions that ``iteration``'s model predicts under its gains for ``count``
+    training pairs drawn with ``seed`` (one batch for every iteration compared); a lost
+    pair's later steps are ``inf``."""
+    pairs = draw_pairs(car, config, count, np.random.default_rng(seed))
+    with torch.no_grad():
+        out = predict(
+            tracking_setup(iteration.model, car, config), torch.tensor(iteration.theta, dtype=F64),
+            torch.as_tensor(pairs.y_window), torch.as_tensor(pairs.u_window),
+            torch.as_tensor(pairs.goal), torch.as_tensor(pairs.window_var),
+            error_map=torch.as_tensor(pairs.error_map),
+        )  # fmt: skip
+    # step t's prediction against the target's t-th point, over the target's H points
+    target_x = np.stack([t.x for t in pairs.targets])
+    target_y = np.stack([t.y for t in pairs.targets])
+    steps = target_x.shape[1]
+    mean, std = out.y_mean[:, :steps].numpy(), out.y_var[:, :steps].sqrt().numpy()
+    return PredictedPaths(target_x, target_y, mean[..., 0], mean[..., 1], std[..., 0],
+                          std[..., 1])  # fmt: skip
+
+
 def run_tracking(
     car: RaceCar,
     config: TrackingConfig,
@@ -227,19 +291,8 @@ def run_tracking(
     drive = car.track.target(0.0, config.drive_seconds, plant.dt)
     for k in range(config.max_iterations):
         model = fit_dynamics(frame_windows(result.rollouts, config.horizon_seconds), config)
-        assert model.posterior is not None
-        setup = ClosedLoopSetup(
-            step=model.step(), noise=model.posterior.noise, history_y=config.history_y,
-            history_u=config.history_u, structure=config.structure, error_index=ERRORS,
-            dt=plant.dt, limit=torch.as_tensor(car.command_limit, dtype=F64),
-            error_weight=config.weight[:3, :3], command_weight=config.weight[3:, 3:],
-            schedule=schedule,
-        )  # fmt: skip
-        pairs = training_pairs(
-            car.track, config.pairs, rng, seconds=config.horizon_seconds, dt=plant.dt,
-            sensor_var=car.noise**2 / config.hold, history_y=config.history_y,
-            history_u=config.history_u,
-        )  # fmt: skip
+        setup = tracking_setup(model, car, config)
+        pairs = draw_pairs(car, config, config.pairs, rng)
         start = tuple(torch.as_tensor(a) for a in (pairs.y_window, pairs.u_window,
                                                    pairs.window_var))  # fmt: skip
         theta, predicted, note = optimize_gains(

@@ -2,7 +2,7 @@
 speed-scheduled PID), PILCO-PID from zero gains and, with the same interaction time,
 Bayesian optimization of the same gains; each run's best controller (by drive cost) driven
 in the 3-lap test on a fresh car; rows, figures (thesis Figs. 14, 18 and 20) and MLflow
-runs.
+runs; thesis Fig. 19's predicted positions over a batch of targets.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ from pipelines.tracking.store import git_commit, use_tracking_store
 from policies.pilco_pid_tracking import (
     TrackingConfig,
     lap_test,
+    predicted_paths,
     run_tracking,
     tune_tracking_by_bayesian_optimization,
 )
@@ -38,6 +39,8 @@ from sysid.reproducible import one_torch_thread
 
 METHODS = ("pilco-pid", "bayes-opt")
 CONTROLLERS = ("pid", "scheduled-pid")
+BANDS_SEED = 2000
+"""Seeds the batch of targets every iteration's prediction is drawn on (Fig. 19)."""
 LAP_TEST_SEED = 1000
 """The lap test's car is seeded ``LAP_TEST_SEED + seed``: its start offset and sensor noise
 are not those of any training drive."""
@@ -100,12 +103,14 @@ def track_job(
                  "experienced_cost": it.experienced_cost, "drive_lateral_rms": it.lateral_rms}
                 for i, it in enumerate(result.iterations)
             ]  # fmt: skip
+            learned = result.iterations
         elif method == "bayes-opt" and budget_seconds is not None:
             bo = tune_tracking_by_bayesian_optimization(RaceCar(seed), config, budget_seconds)
             thetas = [e.theta for e in bo.evaluations]
             costs = [e.cost for e in bo.evaluations]
             rollouts, interaction = len(bo.evaluations), bo.interaction_seconds
             curve = [{"iteration": i, "experienced_cost": c} for i, c in enumerate(costs)]
+            learned = []
         else:
             raise ValueError(f"unknown method '{method}' or no budget (known: {METHODS})")
     k = int(np.argmin(costs))
@@ -115,6 +120,12 @@ def track_job(
     laps = {p: lap_test(np.array(thetas[p]), config, LAP_TEST_SEED + seed) for p in {*picks, k}}
     test = laps[k][0]
     paths = {str(p): laps[p][1].y[:, :2].tolist() for p in picks}
+    with one_torch_thread():  # PILCO-PID's predictions over one batch of targets (Fig. 19)
+        bands = {
+            str(p): _listed(asdict(predicted_paths(learned[p], RaceCar(seed), config,
+                                                   seed=BANDS_SEED)))
+            for p in picks if learned
+        }  # fmt: skip
     row = TrackingRow(
         method=method, controller=controller, seed=seed, iterations=len(thetas),
         rollouts=rollouts, interaction_seconds=interaction, best_iteration=k,
@@ -125,7 +136,47 @@ def track_job(
         seconds=time.perf_counter() - start, budget_seconds=budget_seconds,
     )  # fmt: skip
     params = {f.name: str(getattr(config, f.name)) for f in dataclasses.fields(config)}
-    return {"row": asdict(row), "curve": curve, "paths": paths, "config": params}
+    return {"row": asdict(row), "curve": curve, "paths": paths, "bands": bands,
+            "config": params}  # fmt: skip
+
+
+def _listed(arrays: dict[str, Any]) -> dict[str, Any]:
+    """Arrays as JSON lists, ``inf`` (a lost prediction) as ``None``."""
+    return {k: np.where(np.isfinite(v), v, np.nan).tolist() for k, v in arrays.items()}
+
+
+def band_figure(job: dict[str, Any]) -> go.Figure:
+    """Thesis Fig. 19: one run's predicted positions (mean and 2 sd) over a batch of
+    targets, each in its own frame, at the first, a middle and the final iteration."""
+    from plotly.subplots import make_subplots
+
+    bands = job["bands"]
+    figure = make_subplots(rows=1, cols=len(bands), shared_yaxes=True,
+                           subplot_titles=[f"iteration {k}" for k in bands])  # fmt: skip
+    for col, band in enumerate(bands.values(), start=1):
+        for k in range(len(band["target_x"])):
+            first = col == 1 and k == 0
+            figure.add_trace(go.Scatter(
+                x=band["target_x"][k], y=band["target_y"][k], mode="lines",
+                line={"color": "grey", "dash": "dot"}, name="target", showlegend=first,
+            ), row=1, col=col)  # fmt: skip
+            figure.add_trace(go.Scatter(
+                x=band["mean_x"][k], y=band["mean_y"][k], mode="lines+markers",
+                marker={"size": 3}, name="predicted mean, 2 sd", showlegend=first,
+                error_x={"array": [2 * v if v is not None else None for v in band["std_x"][k]],
+                         "thickness": 0.5},
+                error_y={"array": [2 * v if v is not None else None for v in band["std_y"][k]],
+                         "thickness": 0.5},
+            ), row=1, col=col)  # fmt: skip
+    row = job["row"]
+    figure.update_layout(
+        title=f"racecar {row['method']} ({row['controller']}), seed {row['seed']}: predicted "
+        "positions over a batch of 3 s targets, each in its own frame",
+        template="plotly_white",
+    )  # fmt: skip
+    figure.update_xaxes(title_text="x (m)")
+    figure.update_yaxes(title_text="y (m)", row=1, col=1)
+    return figure
 
 
 def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -289,6 +340,8 @@ def bench_racecar(
             "cost.html": cost_figure(records),
             "track.html": track_figure(RaceTrack(), records[0] if records else None),
         }
+        if banded := [r for r in records if r.get("bands")]:
+            figures["prediction.html"] = band_figure(banded[0])
         publish(out, result, figures=figures)
     return result
 

@@ -45,7 +45,8 @@ def test_rows_figures_and_runs(tmp_path: Path, own_tracking_store: str) -> None:
     figures = tmp_path / "racecar-figures"
     assert (figures / "track.html").stat().st_size > 1000
     assert (figures / "cost.html").stat().st_size > 1000
-    assert assert_pages_self_contained(tmp_path) == 4  # the two written and the two logged
+    assert (figures / "prediction.html").stat().st_size > 1000
+    assert assert_pages_self_contained(tmp_path) == 6  # the three written and the three logged
     runs = mlflow.search_runs(filter_string="tags.plant = 'racecar'", search_all_experiments=True)
     assert sorted(zip(runs["tags.method"], runs["tags.controller"], strict=True)) == sorted(rows)
     ran = runs.set_index(["tags.method", "tags.controller"])["metrics.laps"]

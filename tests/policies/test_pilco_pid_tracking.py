@@ -14,6 +14,7 @@ from policies.pilco_pid_tracking import (
     drive_cost,
     follow,
     lap_test,
+    predicted_paths,
     run_tracking,
     tune_tracking_by_bayesian_optimization,
 )
@@ -71,6 +72,11 @@ def test_the_loop_records_each_iteration_and_its_data() -> None:
         assert 0.0 <= iteration.experienced_cost <= 1.0 and iteration.rollout.seconds <= 2.0
     assert result.best.experienced_cost == min(i.experienced_cost for i in result.iterations)
     assert math.isclose(result.interaction_seconds, sum(r.seconds for r in result.rollouts))
+    # Fig. 19's prediction: each target in its own frame, from the origin, 0.2 m offsets
+    paths = predicted_paths(result.iterations[-1], RaceCar(3), config, count=3, seed=1)
+    assert paths.mean_x.shape == paths.target_x.shape == (3, round(1.0 / 0.04))
+    assert np.all(paths.target_x[:, 0] == 0.0) and np.all(paths.mean_y[:, 0] == 0.0)
+    np.testing.assert_allclose(paths.std_x[:, 0], 0.2, rtol=1e-3)
 
 
 def test_the_scheduled_loop_learns_twice_the_gains_from_zero() -> None:
