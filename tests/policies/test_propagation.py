@@ -389,6 +389,21 @@ def test_an_error_map_of_the_selection_is_the_default() -> None:
         predict(setup, theta, *pairs, error_map=selection[:, :10])
 
 
+def _agrees(y: torch.Tensor, u: torch.Tensor, out, mean_tolerance: float,  # type: ignore[no-untyped-def]
+            sd_tolerance: float) -> bool:  # fmt: skip
+    """Whether Monte Carlo outputs ``y`` and commands ``u`` agree with the prediction ``out``:
+    means within ``mean_tolerance`` predicted sd (beyond 4 standard errors), sd within
+    ``sd_tolerance`` of the predicted, at every step after the start."""
+    for sample, mean, var in ((y, out.y_mean, out.y_var), (u, out.u_mean, out.u_var)):
+        sd = var.sqrt()
+        error = (sample.mean(0) - mean).abs()
+        ratio = sample[:, 1:].std(0) / sd[1:]
+        if not (torch.all(error < mean_tolerance * sd + 4 * sample.std(0) / len(sample) ** 0.5)
+                and torch.all((ratio - 1).abs() < sd_tolerance)):  # fmt: skip
+            return False
+    return True
+
+
 def test_errors_in_a_turning_frame_follow_monte_carlo(cartpole_model) -> None:  # type: ignore[no-untyped-def]
     """The errors of a frame that turns with the goal (``e_t = g_t - P_t y_t``, the race
     car's lateral and heading errors) enter the loop per step: under a frame turning by 1
@@ -399,19 +414,9 @@ def test_errors_in_a_turning_frame_follow_monte_carlo(cartpole_model) -> None:  
     goal[:, 0] = 0.1
     frame = _turning_frame(10, 1.0)
     y, u = _monte_carlo(setup, model, GAINS, start, goal, 50_000, seed=4, error_map=frame)
-
-    def agrees(out) -> bool:  # type: ignore[no-untyped-def]
-        for sample, mean, var in ((y, out.y_mean, out.y_var), (u, out.u_mean, out.u_var)):
-            sd = var.sqrt()
-            error = (sample.mean(0) - mean).abs()
-            ratio = sample[:, 1:].std(0) / sd[1:]
-            if not (torch.all(error < 0.05 * sd + 4 * sample.std(0) / 50_000**0.5)
-                    and torch.all((ratio - 1).abs() < 0.15)):  # fmt: skip
-                return False
-        return True
-
-    assert agrees(predict(setup, GAINS, start[0], start[1], goal, start[2], error_map=frame))
-    assert not agrees(predict(setup, GAINS, start[0], start[1], goal, start[2]))
+    framed = predict(setup, GAINS, start[0], start[1], goal, start[2], error_map=frame)
+    assert _agrees(y, u, framed, 0.05, 0.15)
+    assert not _agrees(y, u, predict(setup, GAINS, start[0], start[1], goal, start[2]), 0.05, 0.15)
 
 
 # --- gain-scheduled PID (eq. 57): gains affine in the measured pole angle ---
@@ -478,16 +483,5 @@ def test_a_scheduled_loop_follows_monte_carlo_over_ten_steps(cartpole_model) -> 
     theta = torch.cat([GAINS, 0.5 * GAINS])
     y, u = _monte_carlo(scheduled, model, theta, start, goal, 50_000, seed=6,
                         schedule=scheduled.schedule)  # fmt: skip
-
-    def agrees(out) -> bool:  # type: ignore[no-untyped-def]
-        for sample, mean, var in ((y, out.y_mean, out.y_var), (u, out.u_mean, out.u_var)):
-            sd = var.sqrt()
-            error = (sample.mean(0) - mean).abs()
-            ratio = sample[:, 1:].std(0) / sd[1:]
-            if not (torch.all(error < 0.2 * sd + 4 * sample.std(0) / 50_000**0.5)
-                    and torch.all((ratio - 1).abs() < 0.35)):  # fmt: skip
-                return False
-        return True
-
-    assert agrees(predict(scheduled, theta, start[0], start[1], goal, start[2]))
-    assert not agrees(predict(setup, GAINS, start[0], start[1], goal, start[2]))
+    assert _agrees(y, u, predict(scheduled, theta, start[0], start[1], goal, start[2]), 0.2, 0.35)
+    assert not _agrees(y, u, predict(setup, GAINS, start[0], start[1], goal, start[2]), 0.2, 0.35)
