@@ -216,10 +216,14 @@ def _start(rollouts: list[Rollout], config: PilcoPidConfig) -> tuple[Tensor, Ten
     return y0.repeat(config.history_y, 1), torch.zeros(config.history_u - 1, du, dtype=F64), var
 
 
-def gain_scale(structure: PIDStructure, limit: Tensor, error_weight: Tensor) -> Tensor:
+def gain_scale(
+    structure: PIDStructure, limit: Tensor, error_weight: Tensor, scheduled: bool = False
+) -> Tensor:
     """A natural unit per gain, so that optimizers see parameters of order one: the gain that
     turns an error of the cost's width ``1/sqrt(Q)`` (over 1 s for I, per 0.1 s for D) into
-    the command limit ``(Du,)``; ``error_weight`` is ``Q`` ``(De, De)``."""
+    the command limit ``(Du,)``; ``error_weight`` is ``Q`` ``(De, De)``. ``scheduled``
+    gains (:class:`policies.pid.GainSchedule`) repeat it for their slopes: the schedule's
+    sigma spans about ``[-1, 1]``, so the same units hold."""
     width = 1 / error_weight.diagonal().sqrt()
     de = width.shape[0]
     scales = []
@@ -227,7 +231,7 @@ def gain_scale(structure: PIDStructure, limit: Tensor, error_weight: Tensor) -> 
         kind, error = divmod(col, de)
         per = {0: 1.0, 1: 1.0, 2: 0.1}[kind]  # P, I (per second), D (times 0.1 s)
         scales.append(float(limit[row]) / float(width[error]) * per)
-    return torch.tensor(scales, dtype=F64)
+    return torch.tensor(scales * (2 if scheduled else 1), dtype=F64)
 
 
 def optimize_gains(
@@ -246,9 +250,7 @@ def optimize_gains(
         The gains, their mean expected cost, and why the search stopped early (or ``None``).
     """
     y_window, u_window, var = start
-    scale = gain_scale(setup.structure, setup.limit, setup.error_weight)
-    if setup.schedule is not None:  # sigma spans about [-1, 1]: the same units
-        scale = scale.repeat(2)
+    scale = gain_scale(setup.structure, setup.limit, setup.error_weight, setup.schedule is not None)
     params = (theta / scale).clone().requires_grad_(True)
     optimizer = torch.optim.LBFGS(
         [params], lr=1.0, max_iter=steps, history_size=20, line_search_fn="strong_wolfe"

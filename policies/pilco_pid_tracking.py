@@ -329,9 +329,7 @@ def tune_tracking_by_bayesian_optimization(
     plant = HeldPlant(car, config.hold)
     schedule = config.schedule(car.track)
     limit = torch.as_tensor(car.command_limit, dtype=F64)
-    scale = gain_scale(config.structure, limit, config.weight[:3, :3])
-    if schedule is not None:
-        scale = scale.repeat(2)
+    scale = gain_scale(config.structure, limit, config.weight[:3, :3], schedule is not None)
     drive = car.track.target(0.0, config.drive_seconds, plant.dt)
 
     def evaluate(theta: np.ndarray) -> Evaluation:

@@ -109,25 +109,39 @@ def test_debug_shows_the_traceback(tmp_path: Path) -> None:
     assert done.returncode == 1 and "Traceback (most recent call last)" in out + err
 
 
-@pytest.fixture
-def long_benchmark(tmp_path: Path, own_tracking_store: str) -> Iterator[subprocess.Popen[str]]:
-    """``deft bench sysid`` of MSGP (about a minute per job) on a local Dask cluster, started
-    and running its first job."""
+def _busy_worker_thread(pid: int) -> bool:
+    """A thread of ``pid`` other than its main one spent over half of 0.5 s on the CPU."""
+    process = psutil.Process(pid)
+    before = {t.id: t.user_time + t.system_time for t in process.threads()}
+    time.sleep(0.5)
+    after = {t.id: t.user_time + t.system_time for t in process.threads()}
+    return any(t - before.get(i, t) > 0.25 for i, t in after.items() if i != pid)
+
+
+@pytest.fixture(params=["dask", "sequential"])
+def long_benchmark(
+    request: pytest.FixtureRequest, tmp_path: Path, own_tracking_store: str
+) -> Iterator[subprocess.Popen[str]]:
+    """``deft bench sysid`` of MSGP (about a minute per job) on a local Dask cluster or on
+    the sequential runner (a worker thread of the command's process), started and running
+    its first job."""
     store = store_with(tmp_path / "store", "dryer")
     bench = _start(
         "bench", "sysid", "--datasets", "dryer", "--models", "msgp", "--seeds", "3",
-        "--runner", "dask", "--workers", "1", "--json", str(tmp_path / "bench.json"),
+        "--runner", request.param, "--workers", "1", "--json", str(tmp_path / "bench.json"),
         "--store", str(store),
     )  # fmt: skip
 
-    def training() -> bool:  # a Dask worker process is up and busy
+    def training() -> bool:  # a Dask worker process, or the job's thread, is up and busy
         try:
+            if request.param == "sequential":
+                return _busy_worker_thread(bench.pid)
             workers = [p for p in _descendants(bench.pid) if "spawn_main" in " ".join(p.cmdline())]
             return any(w.cpu_percent(0.5) > 50 for w in workers)
         except psutil.NoSuchProcess:  # a helper process ended while it was looked at
             return False
 
-    _wait_for(training, 180, "a busy Dask worker")
+    _wait_for(training, 180, "a busy job")
     try:
         yield bench
     finally:
@@ -136,7 +150,9 @@ def long_benchmark(tmp_path: Path, own_tracking_store: str) -> Iterator[subproce
             bench.wait()
 
 
-@pytest.mark.parametrize(("signum", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+@pytest.mark.parametrize(
+    ("signum", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"]
+)
 def test_a_signal_stops_a_benchmark_within_5_s_and_leaves_no_process(
     long_benchmark: subprocess.Popen[str], signum: int, code: int
 ) -> None:
