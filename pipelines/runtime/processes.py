@@ -1,10 +1,11 @@
 """How a ``deft`` process ends: Ctrl-C and SIGTERM stop it within seconds, and no process it
 started outlives it, not even after a ``kill -9``.
 
-- The first SIGINT or SIGTERM raises :class:`KeyboardInterrupt` in the main thread, so
-  ``with`` blocks unwind (MLflow runs end as ``KILLED``, temporary files go). Whatever is
-  still running :data:`GRACE_SECONDS` later (a training job in a worker thread cannot be
-  interrupted) is cut short: the child processes are stopped and the process exits with
+- The first SIGINT or SIGTERM raises :class:`KeyboardInterrupt` in the main thread (during a
+  flow run, SIGTERM raises Prefect's ``TerminationSignal``), so ``with`` blocks unwind
+  (MLflow runs end as ``KILLED``, temporary files go). Whatever is still running
+  :data:`GRACE_SECONDS` later (a training job in a worker thread cannot be interrupted) is
+  cut short: the child processes are stopped and the process exits with
   ``128 + signal``. A second signal does the same at once.
 - A watcher process (its own session, so a terminal's Ctrl-C does not reach it) records the
   process tree of the command every :data:`WATCH_SECONDS`; when the command dies, however it
@@ -101,7 +102,8 @@ def hard_exit(code: int) -> None:
     os._exit(code)
 
 
-def _on_signal(signum: int, frame: FrameType | None) -> None:
+def _start_grace(signum: int) -> None:
+    """Count the signal; a second one cuts the process short at once."""
     global _interrupted
     if _interrupted is not None:
         hard_exit(128 + _interrupted)
@@ -109,7 +111,41 @@ def _on_signal(signum: int, frame: FrameType | None) -> None:
     timer = threading.Timer(GRACE_SECONDS, hard_exit, args=(128 + signum,))
     timer.daemon = True
     timer.start()
+
+
+def _on_signal(signum: int, frame: FrameType | None) -> None:
+    global _handed_on
+    if _handed_on == signum:  # Prefect's bridge, handing on the signal it counted
+        _handed_on = None
+    else:
+        _start_grace(signum)
     raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
+_handed_on: int | None = None
+
+
+def bridge_prefect_sigterm() -> None:
+    """Count SIGTERM when it arrives during a flow run too.
+
+    Prefect's flow engine swaps in its own SIGTERM handler for the run (it raises
+    ``TerminationSignal``) and hands the signal on to ours only once the run has unwound,
+    which waits for the task runner to close: for Dask, 4 s and more while its workers are
+    busy. Wrapping that handler starts the grace period when the signal arrives."""
+    from prefect.utilities import engine
+
+    raise_termination = engine._prefect_sigterm_handler
+    if getattr(raise_termination, "deft_bridge", False):
+        return
+
+    def counted(signum: int, *args: object) -> NoReturn:
+        global _handed_on
+        _start_grace(signum)
+        _handed_on = signum
+        raise_termination(signum, *args)
+
+    counted.deft_bridge = True  # type: ignore[attr-defined]
+    engine._prefect_sigterm_handler = counted
 
 
 def install_signal_handlers() -> None:
@@ -122,11 +158,14 @@ def start_watcher() -> subprocess.Popen[bytes]:
     """A process that stops this process' descendants once this process is gone.
 
     It reads a pipe that only this process holds: end of file means this process died.
+    It keeps none of this process' output streams open: whoever reads them (a pipe, ``tee``)
+    sees the end when this process ends, not when the watcher does.
     """
     read_end, write_end = os.pipe()
     watcher = subprocess.Popen(
         [sys.executable, "-m", "pipelines.runtime.processes", str(os.getpid())],
-        stdin=read_end, start_new_session=True, close_fds=True,
+        stdin=read_end, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        start_new_session=True, close_fds=True,
     )  # fmt: skip
     os.close(read_end)
     global _watch_pipe

@@ -2,9 +2,10 @@
 
 A run opened with :func:`tracked_run` carries the host, pid and process start time as tags
 and ends ``KILLED`` when a ``KeyboardInterrupt`` or ``SystemExit`` (Ctrl-C, SIGTERM turned
-into an interrupt) leaves it, ``FAILED`` on any other exception. MLflow's own
-``with mlflow.start_run()`` marks an interrupt ``FAILED``, and a SIGKILLed process ends
-nothing: :func:`mark_stale_runs` then marks a run ``FAILED`` once its process is gone.
+into an interrupt), or any exception while the process is being interrupted, leaves it,
+``FAILED`` on any other exception. MLflow's own ``with mlflow.start_run()`` marks an
+interrupt ``FAILED``, and a SIGKILLed process ends nothing: :func:`mark_stale_runs` then
+marks a run ``FAILED`` once its process is gone.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
 
 import psutil
+
+from pipelines.runtime.processes import interrupted
 
 if TYPE_CHECKING:
     from mlflow import ActiveRun
@@ -65,8 +68,9 @@ def tracked_run(*, started: float | None = None, **start_run: Any) -> Iterator[A
     except (KeyboardInterrupt, SystemExit) as stop:
         status, interrupt = "KILLED", stop
         raise
-    except BaseException:
-        status = "FAILED"
+    except BaseException as error:
+        # during a flow run SIGTERM arrives as Prefect's TerminationSignal
+        status, interrupt = ("KILLED", error) if interrupted() is not None else ("FAILED", None)
         raise
     finally:
         _end(run.info.run_id, status, interrupt)

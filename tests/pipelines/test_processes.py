@@ -156,6 +156,8 @@ def long_benchmark(
 def test_a_signal_stops_a_benchmark_within_5_s_and_leaves_no_process(
     long_benchmark: subprocess.Popen[str], signum: int, code: int
 ) -> None:
+    import mlflow
+
     children = _descendants(long_benchmark.pid)
     assert long_benchmark.poll() is None
     long_benchmark.send_signal(signum)  # to the process alone, as `kill` does
@@ -165,6 +167,9 @@ def test_a_signal_stops_a_benchmark_within_5_s_and_leaves_no_process(
     assert long_benchmark.returncode == code, err  # what it printed, when it fails
     assert f"interrupted ({signal.Signals(signum).name})" in err and "Traceback" not in err
     assert _gone_within(children, 2.0) == []
+    # the benchmark's run ended as an interrupt, not as a failure or still running
+    runs = mlflow.search_runs(search_all_experiments=True, output_format="list")
+    assert {run.info.status for run in runs} == {"KILLED"}
 
 
 def _ui(port: int) -> subprocess.Popen[str]:
