@@ -138,11 +138,11 @@ def bridge_prefect_sigterm() -> None:
     if getattr(raise_termination, "deft_bridge", False):
         return
 
-    def counted(signum: int, *args: object) -> NoReturn:
+    def counted(sig_num: int, *args: object) -> NoReturn:  # Prefect's signature
         global _handed_on
-        _start_grace(signum)
-        _handed_on = signum
-        raise_termination(signum, *args)
+        _start_grace(sig_num)
+        _handed_on = sig_num
+        raise_termination(sig_num, *args)
 
     counted.deft_bridge = True  # type: ignore[attr-defined]
     engine._prefect_sigterm_handler = counted

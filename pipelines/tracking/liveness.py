@@ -62,7 +62,7 @@ def tracked_run(*, started: float | None = None, **start_run: Any) -> Iterator[A
         start_run |= {"run_id": created.info.run_id}
         tags = {}
     run = mlflow.start_run(tags=tags or None, **start_run)
-    status, interrupt = "FINISHED", None
+    status, interrupt = "FINISHED", None  # type: tuple[str, BaseException | None]
     try:
         yield run
     except (KeyboardInterrupt, SystemExit) as stop:
