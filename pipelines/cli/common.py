@@ -68,7 +68,9 @@ def fail(error: Exception) -> None:
 
 
 def use_prefect() -> None:
-    """Prefect's defaults, and an API to run flows against (the local server if needed)."""
+    """Prefect's defaults, and an API to run flows against (the local server if needed);
+    a SIGTERM during a flow run starts the grace period at once
+    (:func:`pipelines.runtime.processes.bridge_prefect_sigterm`)."""
     apply_prefect_defaults()
     from pipelines.runtime.prefect_server import PrefectServerError, ensure_prefect_api
 
@@ -76,6 +78,9 @@ def use_prefect() -> None:
         ensure_prefect_api(lambda line: console.print(line, highlight=False))
     except PrefectServerError as error:
         fail(error)
+    from pipelines.runtime.processes import bridge_prefect_sigterm
+
+    bridge_prefect_sigterm()  # Prefect reads the API URL on import: only now
 
 
 def split_list(text: str | None) -> list[str]:
