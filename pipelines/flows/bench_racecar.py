@@ -233,7 +233,8 @@ def track_figure(track: RaceTrack, job: dict[str, Any] | None) -> go.Figure:
                                     line={"color": "grey", "width": 1}))  # fmt: skip
     figure.add_trace(go.Scatter(
         x=track.x, y=track.y, mode="markers", name="target speed (m/s)",
-        marker={"color": track.speed, "colorscale": "Viridis", "size": 4, "showscale": True},
+        marker={"color": track.speed, "colorscale": "Viridis", "size": 4, "showscale": True,
+                "colorbar": {"title": {"text": "m/s"}}},
     ))  # fmt: skip
     label = "" if job is None else f"{job['row']['method']} ({job['row']['controller']}), "
     for iteration, path in (job or {}).get("paths", {}).items():
@@ -243,7 +244,7 @@ def track_figure(track: RaceTrack, job: dict[str, Any] | None) -> go.Figure:
     figure.update_layout(
         title="racecar: the track, its target speed and the driven laps",
         xaxis_title="x (m)", yaxis_title="y (m)", template="plotly_white",
-        yaxis={"scaleanchor": "x"},
+        yaxis={"scaleanchor": "x"}, legend={"orientation": "h", "y": -0.15},  # clear of the scale
     )  # fmt: skip
     return figure
 
