@@ -12,27 +12,13 @@ from prefect.task_runners import ThreadPoolTaskRunner
 Runner = Literal["sequential", "dask"]
 
 
-class SequentialTaskRunner(ThreadPoolTaskRunner[Any]):
-    """One job at a time, in a worker thread of the flow's process. Left on an exception
-    (Ctrl-C; SIGTERM, which Prefect's flow engine raises as ``TerminationSignal`` and
-    delivers again once unwound), it does not wait for the running job: a job in a thread
-    cannot be interrupted, and waiting for it kept the signal from
-    :mod:`pipelines.runtime.processes` for as long as the job ran."""
-
-    def __exit__(self, exc_type: Any, exc_value: Any, traceback: Any) -> None:
-        if exc_type is not None and self._executor is not None:
-            self._executor.shutdown(wait=False, cancel_futures=True)
-            self._executor = None
-        super().__exit__(exc_type, exc_value, traceback)
-
-
 def task_runner(
     runner: Runner, workers: int = 2, dask_address: str | None = None
 ) -> ThreadPoolTaskRunner[Any] | Any:
     """One job at a time in this process, or Dask (local cluster of ``workers`` processes
     with one thread each, or the scheduler at ``dask_address``)."""
     if runner == "sequential":
-        return SequentialTaskRunner(max_workers=1)
+        return ThreadPoolTaskRunner(max_workers=1)
     if runner != "dask":
         raise ValueError(f"unknown runner '{runner}' (known: sequential, dask)")
     # distributed narrates every worker start and stop at INFO (workers inherit the env)
