@@ -36,6 +36,8 @@ GRACE_SECONDS = 2.0
 WATCH_SECONDS = 0.2
 
 _interrupted: int | None = None
+_handed_on: int | None = None
+"""The SIGTERM that Prefect's bridge counted and will hand on to :func:`_on_signal`."""
 
 
 def interrupted() -> int | None:
@@ -120,9 +122,6 @@ def _on_signal(signum: int, frame: FrameType | None) -> None:
     else:
         _start_grace(signum)
     raise KeyboardInterrupt(signal.Signals(signum).name)
-
-
-_handed_on: int | None = None
 
 
 def bridge_prefect_sigterm() -> None:
