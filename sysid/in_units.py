@@ -44,12 +44,8 @@ def _normalized_parts(
 ) -> tuple[GPPosterior, Tensor | None, Tensor | None]:
     """The GP (its noise: what is fed back) and the linear part of the normalized model."""
     model, spec = trained.model, trained.spec
-    if isinstance(model, MSGP) and model.selected == "gp-narx" and model.narx is not None:
-        model = model.narx
     if isinstance(model, MSGP):
-        with torch.no_grad():
-            posterior = model.posterior().detached()
-        return dataclasses.replace(posterior, noise=model.process_noise.detach()), None, None
+        model = model.as_narx()
     if not isinstance(model, GPNARX):
         raise ValueError(
             f"the model of dataset '{spec.dataset}' is {spec.model}; a closed loop takes "

@@ -34,12 +34,23 @@ with the initialization and every ``check_every`` Adam steps; the final model is
 afresh on all the data, and is the GP-NARX itself when that simulated the held-out data
 best (:attr:`MSGP.selected`), else MSGP for the best step count. So MSGP never ends worse
 on held-out training data than the GP-NARX it starts from.
+
+For a controlled plant (PILCO-PID's loop, thesis Sec. 7.1.4) the model takes PILCO's GP-NARX
+structure (``narx_options``: change targets, a least-squares linear part, standardized
+training on data in physical units): the pseudo data and hyperparameters then live in the GP's
+standardized space, the linear part stays the GP-NARX's, and every prediction is in the
+data's units. Closed-loop recordings are scored under the closed loop of the policy that
+produced them, memory included; with ``window``, over stretches of ``window`` steps (each
+started from its recorded outputs, all of a length propagated as one batch) instead of whole
+recordings, which is what makes the loss affordable on minutes of 25 Hz rollouts.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import pyro
 import pyro.distributions as dist
@@ -48,21 +59,22 @@ from pyro.nn import PyroParam
 from torch import Tensor
 from torch.distributions import constraints
 
-from sysid.closed_loop import LinearFeedback, closed_loop
 from sysid.evaluate import pooled_rmse
 from sysid.gp import GPPosterior, SquaredExponential, jitter_cholesky
 from sysid.gp.fused_simulation import fused_free_simulation, supports
 from sysid.gp.local_params import LocalParamModule
 from sysid.gp.sparse import Callback
 from sysid.narx import GPNARX, gp_step
-from sysid.simulate import Predictive, Recording, free_simulation
+from sysid.recorded_loops import Policy, Segment, policy_memory, predict_segments, segment_loops
+from sysid.simulate import Predictive, Recording, Step, free_simulation
 
-Policy = LinearFeedback
-"""A memoryless linear feedback on the measured outputs (:meth:`LinearFeedback.static`,
-optionally clipped)."""
 Policies = list[Policy | None] | None
 """Per recording, the feedback policy that produced its inputs (closed loop, eq. 66), or
 ``None`` for open-loop (given) inputs."""
+
+
+_STRUCTURE = ("input_scale", "output_scale", "linear", "bias")
+"""Fixed tensors of a model with PILCO's GP-NARX structure (module docstring)."""
 
 
 def _likelihood(pred: Predictive, lag: int, joint: bool) -> dist.TorchDistribution:
@@ -82,7 +94,9 @@ def _likelihood(pred: Predictive, lag: int, joint: bool) -> dist.TorchDistributi
 class _EmptyGuide(LocalParamModule):
     """Maximum likelihood: no latent sample sites to approximate."""
 
-    def forward(self, recordings: list[Recording], policies: Policies = None) -> None:
+    def forward(
+        self, recordings: list[Recording], policies: Policies = None, segments: object = None
+    ) -> None:
         return None
 
 
@@ -109,6 +123,10 @@ class MSGP(LocalParamModule):
             drops the cross-output covariance (the product of the per-output marginals).
         seed: seeds the initialization.
         jitter: base relative jitter on ``K``.
+        narx_options: options of the initializing :class:`GPNARX` (``target``, ``linear``,
+            ``standardize``, ``snr_max``, ``lengthscale_max``); its structure is the model's.
+        window: score stretches of this many predicted steps (module docstring) rather than
+            whole recordings; ``None``: whole recordings.
     """
 
     inducing: Tensor
@@ -136,8 +154,13 @@ class MSGP(LocalParamModule):
         output_covariance: bool = True,
         seed: int = 0,
         jitter: float = 1e-6,
+        narx_options: Mapping[str, Any] | None = None,
+        window: int | None = None,
     ) -> None:
         super().__init__()
+        if window is not None and window < 1:
+            raise ValueError(f"window {window} must be at least 1 step")
+        self.narx_options, self.window = dict(narx_options or {}), window
         self.output_covariance = output_covariance
         self.history_u, self.history_y = history_u, history_y
         self.num_inducing, self.num_steps, self.lr = num_inducing, num_steps, lr
@@ -160,6 +183,8 @@ class MSGP(LocalParamModule):
         """``gp-narx`` when validation chose the initializing GP-NARX, which then is the model."""
         self.narx: GPNARX | None = None
         """The GP-NARX of the last :meth:`initialize`."""
+        self.error_scale = torch.ones(1, dtype=torch.float64)
+        """Per output, the unit of the held-out error (the data's spread when standardizing)."""
 
     @property
     def lag(self) -> int:
@@ -179,12 +204,22 @@ class MSGP(LocalParamModule):
             num_inducing=self.num_inducing,
             num_steps=self.init_steps,
             seed=self.seed,
+            **self.narx_options,
         )
         losses = narx.fit(recordings, callback=callback)
         self.narx, self.fit_note = narx, narx.fit_note
         post = narx.posterior
         if post is None:
             raise RuntimeError("GP-NARX initialization produced no posterior")
+        scales: dict[str, Tensor] = {}
+        if narx.scales is not None:  # refined where it was trained: the standardized space
+            x_scale, t_scale = narx.scales
+            post = post.rescaled(1 / x_scale, 1 / t_scale)
+            scales = {"input_scale": x_scale, "output_scale": t_scale}
+        linear, bias = narx.output_map()
+        if linear is not None:
+            scales |= {"linear": linear, "bias": torch.zeros_like(post.noise) if bias is None
+                       else bias}  # fmt: skip
         with torch.no_grad():
             mean_at_inducing, _ = post.predict(post.inducing)
         # mostly observation noise: small process noise keeps the predicted states correlated
@@ -198,6 +233,7 @@ class MSGP(LocalParamModule):
             obs_noise=post.noise - process,
             lengthscale=post.lengthscale,
             variance=post.variance,
+            **scales,
         )
         return losses
 
@@ -213,6 +249,13 @@ class MSGP(LocalParamModule):
         self.targets = PyroParam(tensors["targets"].clone())  # type: ignore[assignment]
         for name in ("process_noise", "obs_noise"):
             setattr(self, name, PyroParam(tensors[name].clone(), constraints.positive))
+        # the fixed structure of PILCO's GP-NARX, if any: the standardization the GP lives
+        # in and the linear part in the data's units (module docstring)
+        for name in _STRUCTURE:
+            if name in tensors:
+                self.register_buffer(name, tensors[name].clone())
+            elif name in self._buffers:
+                del self._buffers[name]
 
     def state_tensors(self) -> dict[str, Tensor]:
         """What a trained model is: pseudo data, noises and kernel hyperparameters, or the
@@ -221,7 +264,8 @@ class MSGP(LocalParamModule):
             return {f"narx.{k}": v for k, v in self.narx.state_tensors().items()}
         if self.kernel is None:
             raise RuntimeError("MSGP.state_tensors before fit")
-        names = ("inducing", "targets", "process_noise", "obs_noise")
+        names: tuple[str, ...] = ("inducing", "targets", "process_noise", "obs_noise")
+        names = names + tuple(n for n in _STRUCTURE if n in self._buffers)
         state = {name: getattr(self, name).detach() for name in names}
         state["lengthscale"] = self.kernel.lengthscale.detach()
         state["variance"] = self.kernel.variance.detach()
@@ -253,7 +297,9 @@ class MSGP(LocalParamModule):
         return jitter_cholesky(self._gram()).factor
 
     def posterior(self, chol: Tensor | None = None) -> GPPosterior:
-        """The latent GP as a predictor on its pseudo data (differentiable).
+        """The latent GP as a predictor on its pseudo data (differentiable), in the data's
+        units (rescaled from the standardized space when the model has one); its noise is
+        the observation noise.
 
         Args:
             chol: :meth:`factor`, when the caller has it already.
@@ -264,7 +310,7 @@ class MSGP(LocalParamModule):
         beta = (precision @ self.targets.T[..., None]).squeeze(-1)
         if self.kernel is None:
             raise RuntimeError("MSGP used before initialize/fit")
-        return GPPosterior(
+        posterior = GPPosterior(
             inducing=self.inducing,
             beta=beta,
             precision=precision,
@@ -272,6 +318,43 @@ class MSGP(LocalParamModule):
             variance=self.kernel.variance,
             noise=self.obs_noise,
         )
+        if "input_scale" in self._buffers:
+            return posterior.rescaled(self.input_scale, self.output_scale)
+        return posterior
+
+    def noises(self) -> tuple[Tensor, Tensor]:
+        """Process and observation noise variances ``(Dy,)`` in the data's units."""
+        if "output_scale" in self._buffers:
+            square = self.output_scale**2
+            return self.process_noise * square, self.obs_noise * square
+        return self.process_noise, self.obs_noise
+
+    def output_map(self) -> tuple[Tensor | None, Tensor | None]:
+        """The linear part ``(L, b)`` of ``x_{t+1} = L r + b + f(r)`` (:meth:`GPNARX.output_map`),
+        or ``(None, None)``."""
+        if "linear" in self._buffers:
+            return self.linear, self.bias
+        return None, None
+
+    def step(self, posterior: GPPosterior | None = None) -> Step:
+        """The one-step moments of the latent output (:func:`gp_step`, linear part included)."""
+        return gp_step(self.posterior() if posterior is None else posterior, *self.output_map())
+
+    def as_narx(self) -> GPNARX:
+        """The trained model as a one-step GP-NARX in the data's units, fed back its process
+        noise (what a closed loop on the measured plant adds each step; the observation noise
+        is left out), or the GP-NARX itself when validation chose it."""
+        if self.selected == "gp-narx" and self.narx is not None:
+            return self.narx
+        with torch.no_grad():
+            process, _ = self.noises()
+            posterior = dataclasses.replace(self.posterior().detached(), noise=process.detach())
+            linear, bias = self.output_map()
+        narx = GPNARX(self.history_u, self.history_y, target="output", linear=linear is not None)
+        narx.posterior = posterior
+        if linear is not None and bias is not None:
+            narx.linear_part, narx.bias = linear.detach().clone(), bias.detach().clone()
+        return narx
 
     def complexity(self, chol: Tensor | None = None) -> Tensor:
         """``0.5 log|K|`` summed over outputs (eq. 69), from :meth:`factor` if given."""
@@ -279,63 +362,77 @@ class MSGP(LocalParamModule):
         half_logdet: Tensor = chol.diagonal(dim1=-2, dim2=-1).log().sum()
         return half_logdet
 
-    def _simulate(
-        self, posterior: GPPosterior, u: Tensor, y_init: Tensor, policy: Policy | None = None
-    ) -> Predictive:
-        if policy is None:
-            if supports(posterior, self.history_y):
-                return fused_free_simulation(
-                    posterior, u, y_init, self.history_u, self.history_y,
-                    feedback_noise=self.process_noise, output_noise=self.obs_noise,
-                    init_var=self.obs_noise,
-                )  # fmt: skip
-            return free_simulation(
-                gp_step(posterior), u, y_init, self.history_u, self.history_y,
-                feedback_noise=self.process_noise, output_noise=self.obs_noise,
-                init_var=self.obs_noise,
+    def _open_loop(self, posterior: GPPosterior, u: Tensor, y_init: Tensor) -> Predictive:
+        """Free simulation over given inputs ``(T, Du)`` from ``L`` outputs ``(L, Dy)``."""
+        process, obs = self.noises()
+        if "linear" not in self._buffers and supports(posterior, self.history_y):
+            return fused_free_simulation(
+                posterior, u, y_init, self.history_u, self.history_y,
+                feedback_noise=process, output_noise=obs, init_var=obs,
             )  # fmt: skip
-        if policy.memory_dim:
-            raise ValueError("MSGP's closed loop takes a feedback without memory")
-        # from t = L - 1, whose command is the recording's: the window of given outputs
-        # (latent, each with the observation noise's variance) and the commands before it
-        lag, (ly, lu), dy = self.lag, (self.history_y, self.history_u), y_init.shape[1]
-        window = torch.flip(y_init[lag - ly :], [0]).reshape(-1)
-        commands = torch.flip(u[lag - lu : lag - 1], [0]).reshape(-1)
-        start_cov = torch.block_diag(  # type: ignore[no-untyped-call]
-            torch.diag(self.obs_noise.repeat(ly)),
-            torch.zeros(commands.numel(), commands.numel(), dtype=u.dtype),
-        )
-        loop = closed_loop(
-            gp_step(posterior), policy, torch.cat([window, commands])[None], start_cov[None],
-            u.shape[0] - lag, history_y=ly, history_u=lu, feedback_noise=self.process_noise,
-            output_noise=self.obs_noise, given_commands=u[lag - 1 : lag],
+        return free_simulation(
+            self.step(posterior), u, y_init, self.history_u, self.history_y,
+            feedback_noise=process, output_noise=obs, init_var=obs,
         )  # fmt: skip
-        # next_cov's first block is Cov(x_{t+1}), process noise included
-        cov = torch.cat(
-            [
-                torch.diag(self.obs_noise).expand(lag, dy, dy),
-                loop.next_cov[0, :, :dy, :dy] + torch.diag(self.obs_noise),
-            ]
-        )
-        return Predictive(
-            mean=torch.cat([y_init, loop.x_mean[0, 1:]]),
-            var=cov.diagonal(dim1=1, dim2=2),
-            cov=cov,
-        )
 
-    def forward(self, recordings: list[Recording], policies: Policies = None) -> None:
-        """The generative model: observations of each recording under its predictive marginals.
+    def _closed_loops(self, posterior: GPPosterior, segments: list[Segment]) -> list[Predictive]:
+        """The latent model's predictions of segments of one length ``T``, one batch."""
+        process, obs = self.noises()
+        return segment_loops(self.step(posterior), segments, self.history_y, self.history_u,
+                             feedback_noise=process, output_noise=obs, init_var=obs)  # fmt: skip
 
-        Args:
-            recordings: normalized inputs ``(T, Du)`` and outputs ``(T, Dy)`` per experiment.
-            policies: per recording its feedback policy (closed loop: predicted inputs replace
-                all but the first ``L`` given ones), or ``None`` for all open loop.
-        """
-        chol = self.factor()
-        posterior = self.posterior(chol)
+    def segments(self, recordings: list[Recording], policies: Policies) -> list[Segment]:
+        """What the loss scores: whole recordings, or with :attr:`window` stretches of
+        ``L + window`` samples (the last one ending with the recording), each with its
+        policy's memory from the recorded outputs (:data:`Policy`)."""
+        out: list[Segment] = []
+        lag = self.lag
         for i, (u, y) in enumerate(recordings):
             policy = policies[i] if policies is not None else None
-            pred = self._simulate(posterior, u, y[: self.lag], policy)
+            steps = y.shape[0]
+            length = steps if self.window is None else min(steps, lag + self.window)
+            if length <= lag:
+                continue
+            starts = list(range(0, steps - length + 1, length - lag))
+            if starts[-1] != steps - length:
+                starts.append(steps - length)
+            for start in starts:
+                memory = None if policy is None else policy_memory(policy, y[: start + lag - 1])
+                end = start + length
+                out.append((u[start:end], y[start:end], policy, memory))
+        return out
+
+    def predict_segments(self, segments: list[Segment], posterior: GPPosterior | None = None
+                         ) -> list[Predictive]:  # fmt: skip
+        """Predictions of :meth:`segments`: open-loop ones one by one, closed-loop ones (and,
+        with a :attr:`window`, open-loop ones too, as a feedback that replays the recorded
+        commands) batched by length."""
+        posterior = self.posterior() if posterior is None else posterior
+        return predict_segments(
+            segments, self.lag, lambda u, y_init: self._open_loop(posterior, u, y_init),
+            lambda group: self._closed_loops(posterior, group), batch_open=self.window is not None,
+        )  # fmt: skip
+
+    def forward(
+        self,
+        recordings: list[Recording],
+        policies: Policies = None,
+        segments: list[Segment] | None = None,
+    ) -> None:
+        """The generative model: observations of each recording (or, with :attr:`window`,
+        each stretch of one) under its predictive marginals.
+
+        Args:
+            recordings: inputs ``(T, Du)`` and outputs ``(T, Dy)`` per experiment (normalized,
+                or in physical units with a standardizing ``narx_options``).
+            policies: per recording its feedback policy (closed loop: predicted inputs replace
+                all but the first ``L`` given ones), or ``None`` for all open loop.
+            segments: :meth:`segments` of these, when the caller has them already.
+        """
+        chol = self.factor()
+        segments = self.segments(recordings, policies) if segments is None else segments
+        predictions = self.predict_segments(segments, self.posterior(chol))
+        for i, ((_, y, _, _), pred) in enumerate(zip(segments, predictions, strict=True)):
             with pyro.plate(f"time_{i}", pred.mean.shape[0] - self.lag):
                 likelihood = _likelihood(pred, self.lag, self.output_covariance)
                 pyro.sample(f"y_{i}", likelihood, obs=y[self.lag :])
@@ -374,6 +471,10 @@ class MSGP(LocalParamModule):
         """
         losses: list[float] = []
         self.selected, self.selected_steps, note = "msgp", self.num_steps, None
+        outputs = torch.cat([y for _, y in recordings])
+        self.error_scale = torch.ones(outputs.shape[1], dtype=outputs.dtype)
+        if self.narx_options.get("standardize"):
+            self.error_scale = outputs.std(0).clamp_min(1e-12)
         if self.validation_fraction > 0:
             heads, tails = self._split(recordings, policies)
             self.selected, self.selected_steps, note, losses = self._select(heads, tails, callback)
@@ -424,15 +525,16 @@ class MSGP(LocalParamModule):
         free simulation of the tails is best, a note saying so, and the selection losses."""
         self.initialize([r for r, _ in heads])
         initial = self.narx
+        held_out = self.segments([r for r, _ in tails], [p for _, p in tails])
 
-        def msgp(u: Tensor, y_init: Tensor, policy: Policy | None) -> Predictive:
-            return self.simulate(u, y_init, policy=policy)
+        def msgp() -> list[Predictive]:
+            with torch.no_grad():
+                return self.predict_segments(held_out)
 
-        start = self._held_out_rmse(tails, msgp)
-        # the GP-NARX simulates open loop only; with closed-loop tails it is no candidate
-        narx = float("inf")
-        if initial is not None and all(p is None for _, p in tails):
-            narx = self._held_out_rmse(tails, lambda u, y_init, _: initial.simulate(u, y_init))
+        start = self._held_out_rmse(held_out, msgp())
+        narx = math.inf
+        if initial is not None:
+            narx = self._held_out_rmse(held_out, narx_predictions(initial, held_out, self.window))
         if callback is not None:
             first = {"validation_rmse_gp_narx": narx} if math.isfinite(narx) else {}
             callback(0, first | {"validation_rmse_start": start})
@@ -440,7 +542,7 @@ class MSGP(LocalParamModule):
 
         def check(step: int) -> bool:
             nonlocal best, best_steps, since_best
-            rmse = self._held_out_rmse(tails, msgp)
+            rmse = self._held_out_rmse(held_out, msgp())
             if callback is not None:
                 callback(step, {"validation_rmse": rmse})
             if rmse < best:
@@ -463,15 +565,15 @@ class MSGP(LocalParamModule):
             return "gp-narx", 0, f"validation chose gp-narx ({scores})", losses
         return "msgp", best_steps, f"validation chose msgp ({scores})", losses
 
-    def _held_out_rmse(
-        self,
-        tails: list[tuple[Recording, Policy | None]],
-        simulate: Callable[[Tensor, Tensor, Policy | None], Predictive],
-    ) -> float:
-        """Free-simulation RMSE of ``simulate(u, y_init, policy)`` over the held-out samples
-        (normalized units)."""
-        lag = self.lag
-        return pooled_rmse([(simulate(u, y[:lag], p).mean[lag:], y[lag:]) for (u, y), p in tails])
+    def _held_out_rmse(self, segments: list[Segment], predictions: list[Predictive]) -> float:
+        """Free-simulation RMSE over the held-out samples, per output in units of the data's
+        spread when the model standardizes (normalized data: as it is); ``inf`` when a
+        prediction overflowed."""
+        lag, scale = self.lag, self.error_scale
+        pairs = [(p.mean[lag:] / scale, y[lag:] / scale)
+                 for (_, y, _, _), p in zip(segments, predictions, strict=True)]  # fmt: skip
+        rmse = pooled_rmse(pairs)
+        return rmse if math.isfinite(rmse) else math.inf
 
     def _train(
         self,
@@ -485,13 +587,14 @@ class MSGP(LocalParamModule):
     ) -> list[float]:
         """Adam on the trajectory loss from the current parameters; ``stop(step)``, called
         every ``check_every`` steps and after the last, ends the run early on ``True``."""
-        samples = sum(y.shape[0] - self.lag for _, y in recordings)
+        segments = self.segments(recordings, policies)
+        samples = sum(y.shape[0] - self.lag for _, y, _, _ in segments)
         loss_module = pyro.infer.Trace_ELBO()(self, _EmptyGuide())  # type: ignore[no-untyped-call]
         optimizer = torch.optim.Adam(loss_module.parameters(), lr=self.lr)
         losses = []
         for step in range(num_steps):
             optimizer.zero_grad()
-            loss = loss_module(recordings, policies) / samples
+            loss = loss_module(recordings, policies, segments) / samples
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"MSGP training diverged at step {step}")
             loss.backward()
@@ -507,12 +610,27 @@ class MSGP(LocalParamModule):
     def simulate(self, u: Tensor, y_init: Tensor, *, policy: Policy | None = None) -> Predictive:
         """Free simulation from ``L`` observed outputs ``(L, Dy)`` over inputs ``(T, Du)``.
 
-        Closed loop with ``policy``, only the first ``L`` inputs are used (not when validation
-        selected the GP-NARX, which simulates open loop only).
+        Closed loop with ``policy``, only the first ``L`` inputs are used (the policy's memory
+        starts from ``y_init``, :data:`Policy`).
         """
+        segment = (u, y_init, policy, None if policy is None else
+                   policy_memory(policy, y_init[: self.lag - 1]))  # fmt: skip
         if self.selected == "gp-narx" and self.narx is not None:
-            if policy is not None:
-                raise ValueError("the selected GP-NARX simulates open loop only")
-            return self.narx.simulate(u, y_init)
+            return narx_predictions(self.narx, [segment], None)[0]
         with torch.no_grad():
-            return self._simulate(self.posterior(), u, y_init, policy)
+            return self.predict_segments([segment])[0]
+
+
+def narx_predictions(narx: GPNARX, segments: list[Segment], window: int | None) -> list[Predictive]:
+    """A GP-NARX's predictions of MSGP's segments (:meth:`MSGP.predict_segments`), its noise
+    fed back, none added to the outputs."""
+    if narx.posterior is None:
+        raise RuntimeError("narx_predictions before the GP-NARX is fitted")
+    noise = narx.posterior.noise
+    zero = torch.zeros_like(noise)
+
+    def closed(group: list[Segment]) -> list[Predictive]:
+        return segment_loops(narx.step(), group, narx.history_y, narx.history_u,
+                             feedback_noise=noise, output_noise=zero, init_var=zero)  # fmt: skip
+
+    return predict_segments(segments, narx.lag, narx.simulate, closed, window is not None)

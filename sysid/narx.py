@@ -114,6 +114,10 @@ class GPNARX:
         self.num_inducing, self.num_steps, self.seed = num_inducing, num_steps, seed
         self.gp: SparseGP | None = None
         self.posterior: GPPosterior | None = None
+        self.scales: tuple[Tensor, Tensor] | None = None
+        """With ``standardize``: the regressors' ``(D,)`` and the GP targets' ``(Dy,)`` scales
+        its posterior was rescaled by (``posterior.rescaled(1 / x, 1 / t)`` is the GP as
+        trained, which :class:`sysid.msgp.MSGP` refines)."""
 
     @property
     def lag(self) -> int:
@@ -162,6 +166,7 @@ class GPNARX:
             self.posterior = self.gp.posterior(x, target).detached()
         if x_scale is not None and t_scale is not None:
             self.posterior = self.posterior.rescaled(x_scale, t_scale)
+            self.scales = (x_scale, t_scale)
         self.last_jitter = self.gp.last_jitter
         return losses
 

@@ -39,7 +39,7 @@ def test_program_observes_every_trajectory_under_its_marginals() -> None:
     # the log-likelihood equals the sum of the marginals' log densities
     post = model.posterior()
     u, y = data[0]
-    pred = model._simulate(post, u, y[:1])
+    pred = model._open_loop(post, u, y[:1])
     manual = torch.distributions.Normal(pred.mean[1:], pred.var[1:].sqrt()).log_prob(y[1:]).sum()
     torch.testing.assert_close(trace.nodes["y_0"]["fn"].log_prob(y[1:]).sum(), manual)
 
@@ -218,7 +218,7 @@ def test_several_outputs_are_scored_under_their_joint_covariance() -> None:
     (u, y) = data[0]
     model = small_model(seed=9)
     model.initialize(data)
-    pred = model._simulate(model.posterior(), u, y[:1])
+    pred = model._open_loop(model.posterior(), u, y[:1])
     assert pred.cov is not None and pred.cov.shape == (80, 2, 2)
     joint = torch.distributions.MultivariateNormal(pred.mean[1:], pred.cov[1:])
     marginals = torch.distributions.Normal(pred.mean[1:], pred.var[1:].sqrt())
