@@ -18,6 +18,7 @@ commands to its limits, and the prediction propagates that clip.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -29,9 +30,11 @@ from numpy.typing import NDArray
 from torch import Tensor
 
 from policies.cost import saturating_cost
-from policies.pid import PIDController, PIDStructure
+from policies.pid import PIDController, PIDStructure, pid_feedback
 from policies.plants.base import Plant, Rollout, Signal, run_episode, white_noise_rollouts
 from policies.propagation import ClosedLoopPrediction, ClosedLoopSetup, predict
+from sysid.closed_loop import LinearFeedback
+from sysid.msgp import MSGP
 from sysid.narx import GPNARX
 
 F64 = torch.float64
@@ -56,6 +59,10 @@ class PilcoPidConfig:
         num_inducing: FITC inducing inputs.
         gp_steps: L-BFGS iterations of the GP hyperparameters.
         policy_steps: L-BFGS iterations of the gains per iteration.
+        model: ``gp-narx`` (PILCO's, trained on one-step errors) or ``msgp`` (that GP-NARX
+            refined on the rollouts' closed-loop trajectories, :func:`fit_dynamics`).
+        msgp_steps: the most Adam steps of MSGP's trajectory loss per iteration.
+        msgp_window: controller steps per stretch MSGP's loss predicts (2 s at 25 Hz).
         seed: seeds the random commands and the GP's inducing inputs.
     """
 
@@ -73,6 +80,9 @@ class PilcoPidConfig:
     num_inducing: int = 100
     gp_steps: int = 100
     policy_steps: int = 30
+    model: str = "gp-narx"
+    msgp_steps: int = 100
+    msgp_window: int = 50
     success: str = "balanced"
     """``balanced``: the episode ran its full length within the safety limits (the thesis'
     criterion); ``settled``: also ended at the goal (:func:`settled`)."""
@@ -135,6 +145,8 @@ class PilcoPidResult:
 
     rollouts: list[Rollout] = field(default_factory=list)
     iterations: list[Iteration] = field(default_factory=list)
+    gains: list[NDArray[np.float64] | None] = field(default_factory=list)
+    """Per rollout the gains that drove it, ``None`` for a random (or given) one."""
 
     @property
     def interaction_seconds(self) -> float:
@@ -161,31 +173,75 @@ class ModelBudget(Protocol):
     def seed(self) -> int: ...
 
 
-def fit_dynamics(rollouts: list[Rollout], config: ModelBudget) -> GPNARX:
+def fit_dynamics(
+    rollouts: list[Rollout],
+    config: ModelBudget,
+    feedbacks: list[LinearFeedback | None] | None = None,
+    model: str = "gp-narx",
+    msgp_steps: int = 100,
+    msgp_window: int = 50,
+) -> GPNARX:
     """GP-NARX on output differences from every rollout, in physical units: a least-squares
-    linear part, the GP on its residual (standardized inside), PILCO's curbs."""
-    recordings = [
-        (torch.as_tensor(r.u), torch.as_tensor(r.y))
-        for r in rollouts
-        if len(r.t) > max(config.history_u, config.history_y)
-    ]
+    linear part, the GP on its residual (standardized inside), PILCO's curbs.
+
+    With ``model="msgp"`` (thesis Sec. 7.1.4) that GP-NARX starts an MSGP of the same
+    structure, trained on the rollouts' trajectories, each in closed loop under the PID that
+    drove it (``feedbacks``, :func:`rollout_feedback`; ``None``: its recorded commands), over
+    stretches of ``msgp_window`` steps; its validation on the newest rollouts keeps the
+    better of the two by the closed-loop free-simulation error (:class:`sysid.msgp.MSGP`).
+    The result is the chosen model as a one-step GP-NARX in units; its :attr:`fit_note`
+    says which was chosen.
+    """
+    lag = max(config.history_u, config.history_y)
+    chosen = [k for k, r in enumerate(rollouts) if len(r.t) > lag]
+    recordings = [(torch.as_tensor(rollouts[k].u), torch.as_tensor(rollouts[k].y)) for k in chosen]
     if not recordings:
         raise ValueError("no rollout is longer than the model's history")
-    model = dynamics_model(config)
-    model.fit(recordings)
-    return model
+    if model == "gp-narx":
+        narx = dynamics_model(config)
+        narx.fit(recordings)
+        return narx
+    if model != "msgp":
+        raise ValueError(f"unknown dynamics model '{model}' (known: gp-narx, msgp)")
+    msgp = MSGP(
+        config.history_u, config.history_y, num_inducing=config.num_inducing,
+        num_steps=msgp_steps, init_steps=config.gp_steps, seed=config.seed, window=msgp_window,
+        narx_options=DYNAMICS_STRUCTURE | CURBS,
+    )  # fmt: skip
+    policies = None if feedbacks is None else [feedbacks[k] for k in chosen]
+    try:
+        msgp.fit(recordings, policies=policies)
+    except FloatingPointError as error:  # the trajectory loss diverged: the GP-NARX of all
+        narx = dynamics_model(config)
+        narx.fit(recordings)
+        narx.origin = f"MSGP training failed ({error}); gp-narx kept"
+        return narx
+    return msgp.as_narx()
+
+
+def rollout_feedback(theta: NDArray[np.float64], config: PilcoPidConfig, dt: float,
+                     output_dim: int, limit: NDArray[np.float64]) -> LinearFeedback:  # fmt: skip
+    """The PID ``theta`` that drove a rollout, as the loop MSGP's training replays: eqs.
+    35-41 with the zero goal, clipped at the plant's ``limit``, the same at every step."""
+    loop = pid_feedback(
+        config.structure, torch.as_tensor(theta, dtype=F64), config.error_index, output_dim, dt,
+        torch.zeros(1, len(config.error_index), dtype=F64), torch.as_tensor(limit, dtype=F64),
+    )  # fmt: skip
+    return dataclasses.replace(loop, offset=loop.offset[0], memory_offset=loop.memory_offset[0])
 
 
 DYNAMICS_STRUCTURE = {"target": "change", "linear": True, "standardize": True}
 """PILCO-PID's GP-NARX options (thesis Sec. 4.3.1), also what a saved model is loaded with."""
+CURBS = {"snr_max": 500.0, "lengthscale_max": 100.0}
+"""PILCO's hyperparameter curbs on that GP-NARX (appendix B.1.1 (ii))."""
 
 
 def dynamics_model(config: ModelBudget) -> GPNARX:
     """The untrained GP-NARX of :func:`fit_dynamics`."""
     return GPNARX(
         config.history_u, config.history_y, num_inducing=config.num_inducing,
-        num_steps=config.gp_steps, snr_max=500.0, lengthscale_max=100.0, seed=config.seed,
-        **DYNAMICS_STRUCTURE,  # type: ignore[arg-type]
+        num_steps=config.gp_steps, seed=config.seed,
+        **(DYNAMICS_STRUCTURE | CURBS),  # type: ignore[arg-type]
     )  # fmt: skip
 
 
@@ -350,6 +406,7 @@ def run_pilco_pid(
     check_problem(plant, config)
     held = HeldPlant(plant, config.hold)
     result = PilcoPidResult(rollouts=list(rollouts or []) or random_rollouts(held, config))
+    result.gains = [None] * len(result.rollouts)
     gains = torch.zeros(config.structure.num_parameters, dtype=F64)
     if theta is not None:
         gains = torch.as_tensor(theta, dtype=F64)
@@ -357,7 +414,16 @@ def run_pilco_pid(
     goal = torch.zeros(steps, len(config.error_index), dtype=F64)
     given = model
     for k in range(config.max_iterations):
-        model = given if k == 0 and given is not None else fit_dynamics(result.rollouts, config)
+        if k == 0 and given is not None:
+            model = given
+        else:
+            feedbacks = [
+                None if g is None
+                else rollout_feedback(g, config, held.dt, len(plant.outputs), held.command_limit)
+                for g in result.gains
+            ]  # fmt: skip
+            model = fit_dynamics(result.rollouts, config, feedbacks, config.model,
+                                 config.msgp_steps, config.msgp_window)  # fmt: skip
         setup = closed_loop_setup(model, held, config)
         start = _start(result.rollouts, config)
         gains, predicted, note = optimize_gains(setup, gains, start, goal, config.policy_steps)
@@ -366,6 +432,7 @@ def run_pilco_pid(
         controller = PIDController(config.structure, gains.numpy(), held.dt, config.error_index)
         rollout = run_episode(held, controller)  # the plant clips
         result.rollouts.append(rollout)
+        result.gains.append(gains.numpy().copy())
         iteration = Iteration(
             theta=gains.tolist(),
             predicted_cost=predicted,

@@ -183,6 +183,8 @@ class MSGP(LocalParamModule):
         """``gp-narx`` when validation chose the initializing GP-NARX, which then is the model."""
         self.narx: GPNARX | None = None
         """The GP-NARX of the last :meth:`initialize`."""
+        self.selection_note: str | None = None
+        """Which model validation chose and on what scores (``None`` without validation)."""
         self.error_scale = torch.ones(1, dtype=torch.float64)
         """Per output, the unit of the held-out error (the data's spread when standardizing)."""
 
@@ -345,13 +347,14 @@ class MSGP(LocalParamModule):
         noise (what a closed loop on the measured plant adds each step; the observation noise
         is left out), or the GP-NARX itself when validation chose it."""
         if self.selected == "gp-narx" and self.narx is not None:
+            self.narx.origin = self.selection_note
             return self.narx
         with torch.no_grad():
             process, _ = self.noises()
             posterior = dataclasses.replace(self.posterior().detached(), noise=process.detach())
             linear, bias = self.output_map()
         narx = GPNARX(self.history_u, self.history_y, target="output", linear=linear is not None)
-        narx.posterior = posterior
+        narx.posterior, narx.origin = posterior, self.selection_note
         if linear is not None and bias is not None:
             narx.linear_part, narx.bias = linear.detach().clone(), bias.detach().clone()
         return narx
@@ -483,6 +486,7 @@ class MSGP(LocalParamModule):
         report = (lambda k, m: callback(offset + k, m)) if chose_narx and callback else None
         narx_losses = self.initialize(recordings, callback=report)
         self.fit_note = "; ".join(n for n in (self.fit_note, note) if n) or None
+        self.selection_note = note
         if chose_narx:
             return losses + narx_losses
         final = self._train(recordings, policies, self.selected_steps, "loss", offset, callback)

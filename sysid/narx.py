@@ -114,6 +114,8 @@ class GPNARX:
         self.num_inducing, self.num_steps, self.seed = num_inducing, num_steps, seed
         self.gp: SparseGP | None = None
         self.posterior: GPPosterior | None = None
+        self.origin: str | None = None
+        """How another model's training chose this one (:meth:`sysid.msgp.MSGP.as_narx`)."""
         self.scales: tuple[Tensor, Tensor] | None = None
         """With ``standardize``: the regressors' ``(D,)`` and the GP targets' ``(Dy,)`` scales
         its posterior was rescaled by (``posterior.rescaled(1 / x, 1 / t)`` is the GP as
@@ -126,8 +128,10 @@ class GPNARX:
 
     @property
     def fit_note(self) -> str | None:
-        """The GP training's restarts after non-finite evaluations (:attr:`SparseGP.fit_note`)."""
-        return self.gp.fit_note if self.gp is not None else None
+        """The GP training's restarts after non-finite evaluations (:attr:`SparseGP.fit_note`)
+        and how the model was chosen, where another model produced it (:attr:`origin`)."""
+        parts = (self.gp.fit_note if self.gp is not None else None, self.origin)
+        return "; ".join(p for p in parts if p) or None
 
     def fit(self, recordings: list[Recording], *, callback: Callback | None = None) -> list[float]:
         """Train on normalized recordings; returns the loss trace.

@@ -209,6 +209,13 @@ def bench_pilco_pid_command(
     methods: Annotated[str, typer.Option(help="Comma-separated: pilco-pid, bayes-opt.")] = (
         "pilco-pid,bayes-opt"
     ),
+    models: Annotated[
+        str,
+        typer.Option(
+            help="PILCO-PID's dynamics models, comma-separated: gp-narx (trained on one-step "
+            "errors), msgp (refined on the rollouts' closed-loop trajectories)."
+        ),
+    ] = "gp-narx",
     iterations: Annotated[
         int, typer.Option(help="Policy iterations after the random rollouts.")
     ] = 8,
@@ -239,6 +246,11 @@ def bench_pilco_pid_command(
         raise typer.BadParameter(f"unknown controllers {unknown} (known: pid, scheduled-pid)")
     if plant != "racecar" and controllers != ["pid"]:
         raise typer.BadParameter("a scheduled PID is built for racecar only")
+    model_list = split_list(models)
+    if not model_list or (unknown := [m for m in model_list if m not in ("gp-narx", "msgp")]):
+        raise typer.BadParameter(f"unknown models '{models}' (known: gp-narx, msgp)")
+    if plant == "racecar" and model_list != ["gp-narx"]:
+        raise typer.BadParameter("on racecar PILCO-PID runs on gp-narx only")
     if plant == "racecar":
         if "pilco-pid" not in method_list:
             raise typer.BadParameter(
@@ -278,13 +290,14 @@ def bench_pilco_pid_command(
     try:
         result = run_benchmark(
             plant, parse_seeds(seeds), str(json_path), str(store), method_list, iterations,
-            runner=runner, workers=workers, resume=resume,  # type: ignore[arg-type]
+            runner=runner, workers=workers, resume=resume, models=model_list,  # type: ignore[arg-type]
         )  # fmt: skip
     except DataError as error:  # a partial file of another configuration to resume
         fail(error)
     for entry in result["summary"]:
+        label = entry["method"] + (f" ({entry['model']})" if entry["model"] else "")
         console.print(
-            f"{entry['method']}: {entry['successes']}/{entry['seeds']} seeds succeeded; over all "
+            f"{label}: {entry['successes']}/{entry['seeds']} seeds succeeded; over all "
             f"seeds (a failure with its budget) rollouts {entry['rollouts_mean']:.1f} "
             f"({entry['rollouts_std']:.1f}), interaction s {entry['interaction_seconds_mean']:.1f} "
             f"({entry['interaction_seconds_std']:.1f})",

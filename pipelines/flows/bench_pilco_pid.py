@@ -70,6 +70,9 @@ class PidRow:
     """Bayesian optimization: the rollouts it was given (PILCO-PID's on the same seed)."""
     budget_seconds: float | None = None
     """Bayesian optimization: the plant seconds it was given (PILCO-PID's on the same seed)."""
+    model: str | None = None
+    """PILCO-PID's dynamics model (``gp-narx`` or ``msgp``); ``None`` for Bayesian
+    optimization, which has none."""
 
 
 def _pilco_row(result: PilcoPidResult, config: PilcoPidConfig, seed: int, seconds: float) -> PidRow:
@@ -86,34 +89,45 @@ def _pilco_row(result: PilcoPidResult, config: PilcoPidConfig, seed: int, second
         last.experienced_cost,
         dict(zip(config.structure.names, last.theta, strict=True)),
         seconds,
+        model=config.model,
     )
 
 
-@task(task_run_name="{method}-{plant}-seed{seed}", cache_policy=NO_CACHE)
+def rollouts_name(plant: str, method: str, seed: int, model: str | None) -> str:
+    """The rollouts dataset of one job: ``<plant>-<method>-seed<k>``, with ``-msgp`` after
+    the method for PILCO-PID on MSGP."""
+    tag = f"-{model}" if model not in (None, "gp-narx") else ""
+    return f"{plant}-{method}{tag}-seed{seed}"
+
+
+@task(task_run_name="{method}-{model}-{plant}-seed{seed}", cache_policy=NO_CACHE)
 def tune_job(
     plant: str, method: str, seed: int, store: str, max_iterations: int,
-    budget: tuple[int, float] | None = None,
+    budget: tuple[int, float] | None = None, model: str | None = "gp-narx",
 ) -> dict[str, Any]:  # fmt: skip
-    """One (method, seed): the row, the per-iteration curve and what the figures need.
+    """One (method, model, seed): the row, the per-iteration curve and what the figures need.
     ``budget``, the rollouts and plant seconds PILCO-PID used on the same seed, is Bayesian
-    optimization's (default: PILCO-PID's largest rollout budget).
+    optimization's (default: PILCO-PID's largest rollout budget); ``model`` PILCO-PID's
+    dynamics model.
 
     Runs on one torch thread (:func:`sysid.reproducible.one_torch_thread`), so the numbers do
     not depend on the runner."""
     with one_torch_thread():
-        return _tune(plant, method, seed, store, max_iterations, budget)
+        return _tune(plant, method, seed, store, max_iterations, budget, model)
 
 
 def _tune(
     plant: str, method: str, seed: int, store: str, max_iterations: int,
-    budget: tuple[int, float] | None = None,
+    budget: tuple[int, float] | None = None, model: str | None = "gp-narx",
 ) -> dict[str, Any]:  # fmt: skip
     import time
 
     config = default_config(plant, seed)
     config = dataclasses.replace(config, max_iterations=max_iterations)
+    name = rollouts_name(plant, method, seed, model if method == "pilco-pid" else None)
     start = time.perf_counter()
     if method == "pilco-pid":
+        config = dataclasses.replace(config, model=model or "gp-narx")
         result = run_pilco_pid(make_plant(plant, seed), config)
         row = _pilco_row(result, config, seed, time.perf_counter() - start)
         rollouts = result.rollouts
@@ -122,7 +136,7 @@ def _tune(
              "experienced_cost": it.experienced_cost, "success": it.success, "note": it.note}
             for k, it in enumerate(result.iterations)
         ]  # fmt: skip
-        hand_over = hand_over_models(plant, seed, config, result)
+        hand_over = hand_over_models(plant, seed, config, result, name)
         bands = [
             {"iteration": k + 1, "mean": it.prediction.y_mean.tolist(),
              "std": it.prediction.y_var.sqrt().tolist(), "y": it.rollout.y.tolist(),
@@ -162,11 +176,12 @@ def _tune(
     if plant == "cartpole-lag":
         row = with_trials(row, config)
     dataset = rollouts_dataset(
-        f"{plant}-{method}-seed{seed}",
+        name,
         make_plant(plant, seed),
         rollouts,
         (config.history_y, config.history_u),
-        f"{method} rollouts on {plant}, seed {seed}",
+        f"{method} rollouts on {plant}, seed {seed}"
+        + (f" (dynamics model {config.model})" if method == "pilco-pid" else ""),
     )
     written = write_dataset(dataset, store)
     return {
@@ -187,14 +202,13 @@ def with_trials(row: PidRow, config: PilcoPidConfig) -> PidRow:
 
 
 def hand_over_models(
-    plant: str, seed: int, config: PilcoPidConfig, result: PilcoPidResult
+    plant: str, seed: int, config: PilcoPidConfig, result: PilcoPidResult, dataset: str
 ) -> list[tuple[SavedDynamics, SavedPolicy, float, int]]:
-    """Each iteration's dynamics model and controller, ready to register, and the number of
-    rollouts the model was trained on."""
+    """Each iteration's dynamics model (an MSGP as its one-step GP-NARX in units) and
+    controller, ready to register, and the number of rollouts the model was trained on."""
     held_dt = make_plant(plant, seed).dt * config.hold
     layout = dynamics_layout(
-        plant, (config.history_y, config.history_u), config.hold, held_dt,
-        f"{plant}-pilco-pid-seed{seed}",
+        plant, (config.history_y, config.history_u), config.hold, held_dt, dataset
     )  # fmt: skip
     limit = make_plant(plant, seed).command_limit
     out = []
@@ -223,12 +237,12 @@ def cost_figure(jobs: list[dict[str, Any]]) -> go.Figure:
         if job["row"]["method"] != "pilco-pid":
             continue
         k = [c["iteration"] for c in job["curve"]]
-        seed = job["row"]["seed"]
+        seed = f"{job['row'].get('model') or 'gp-narx'} seed {job['row']['seed']}"
         figure.add_trace(
             go.Scatter(
                 x=k,
                 y=[c["predicted_cost"] for c in job["curve"]],
-                name=f"seed {seed} predicted",
+                name=f"{seed} predicted",
                 line={"dash": "dash"},
             )
         )
@@ -236,7 +250,7 @@ def cost_figure(jobs: list[dict[str, Any]]) -> go.Figure:
             go.Scatter(
                 x=k,
                 y=[c["experienced_cost"] for c in job["curve"]],
-                name=f"seed {seed} experienced",
+                name=f"{seed} experienced",
             )
         )
     figure.update_layout(
@@ -245,6 +259,31 @@ def cost_figure(jobs: list[dict[str, Any]]) -> go.Figure:
         yaxis_title="cost per step",
         template="plotly_white",
     )
+    return figure
+
+
+def model_cost_figure(jobs: list[dict[str, Any]]) -> go.Figure:
+    """Thesis Fig. 24's layout: predicted and experienced cost per iteration, mean and std
+    over seeds, per dynamics model. A seed that succeeded keeps its last costs after it
+    stopped (it is done, at that cost), so every iteration averages every seed."""
+    figure = go.Figure()
+    pilco = [j for j in jobs if j["row"]["method"] == "pilco-pid" and j["curve"]]
+    for model in dict.fromkeys(j["row"].get("model") or "gp-narx" for j in pilco):
+        curves = [j["curve"] for j in pilco if (j["row"].get("model") or "gp-narx") == model]
+        length = max(len(c) for c in curves)
+        for kind, dash in (("predicted_cost", "dash"), ("experienced_cost", None)):
+            values = np.array([[c[min(k, len(c) - 1)][kind] for k in range(length)]
+                               for c in curves])  # fmt: skip
+            figure.add_trace(go.Scatter(
+                x=list(range(1, length + 1)), y=values.mean(0),
+                error_y={"type": "data", "array": values.std(0), "visible": True},
+                name=f"{model} {kind.split('_')[0]} ({len(curves)} seeds)",
+                line={"dash": dash},
+            ))  # fmt: skip
+    figure.update_layout(
+        title="PILCO-PID per dynamics model: cost per step, mean and std over seeds",
+        xaxis_title="iteration", yaxis_title="cost per step", template="plotly_white",
+    )  # fmt: skip
     return figure
 
 
@@ -297,15 +336,15 @@ def band_figure(job: dict[str, Any], outputs: list[str]) -> go.Figure:
 
 
 def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per method, over every seed: successes and the success rate, and mean/std of the
-    rollouts and interaction seconds each seed used, a seed that never succeeded counted
-    with all it ran (its budget)."""
+    """Per method and dynamics model, over every seed: successes and the success rate, and
+    mean/std of the rollouts and interaction seconds each seed used, a seed that never
+    succeeded counted with all it ran (its budget)."""
     out = []
-    for method in dict.fromkeys(r["method"] for r in rows):
-        group = [r for r in rows if r["method"] == method]
+    for method, model in dict.fromkeys((r["method"], r.get("model")) for r in rows):
+        group = [r for r in rows if r["method"] == method and r.get("model") == model]
         successes = sum(bool(r["success"]) for r in group)
         entry: dict[str, Any] = {
-            "method": method, "seeds": len(group), "successes": successes,
+            "method": method, "model": model, "seeds": len(group), "successes": successes,
             "success_rate": successes / len(group),
         }  # fmt: skip
         for key in ("rollouts", "interaction_seconds"):
@@ -328,13 +367,15 @@ def _job_line(record: dict[str, Any]) -> str:
 def _record_job(
     plant: str, experiment: str, parent_run_id: str, job: dict[str, Any], store: str
 ) -> str:
-    """One (method, seed) as a nested run, with each iteration's models registered; its id."""
+    """One job as a nested run named as its rollouts dataset, with each iteration's models
+    registered; its id."""
     import mlflow
 
     row = job["row"]
     with tracked_run(
-        experiment_id=experiment, run_name=f"{plant}-{row['method']}-seed{row['seed']}",
-        nested=True, parent_run_id=parent_run_id, tags={"plant": plant, "method": row["method"]},
+        experiment_id=experiment, run_name=job["dataset"]["name"], nested=True,
+        parent_run_id=parent_run_id,
+        tags={"plant": plant, "method": row["method"], "model": row.get("model") or "none"},
     ) as child:  # fmt: skip
         mlflow.log_params(job["config"] | {"method": row["method"]})
         for c in job["curve"]:
@@ -352,7 +393,8 @@ def _record_job(
         log_dataset_input(store, dataset["name"], dataset["sha256"], "rollouts")
         for k, (dynamics, policy, cost, used) in enumerate(job["hand_over"], start=1):
             lineage = {"dataset": dataset["name"], "dataset_sha256": dataset["sha256"],
-                       "rollouts": str(used)}  # fmt: skip
+                       "rollouts": str(used),
+                       "trained_as": row.get("model") or "gp-narx"}  # fmt: skip
             registered = register_iteration(
                 make_plant(plant), dynamics, policy, cost, child.info.run_id, k, lineage
             )
@@ -364,24 +406,34 @@ def _record_job(
 @flow(name="bench-pilco-pid", task_runner=ThreadPoolTaskRunner(max_workers=1))
 def bench_pilco_pid(
     plant: str, seeds: list[int], out_json: str, store: str, methods: list[str],
-    max_iterations: int = 8, resume: bool = False,
+    max_iterations: int = 8, resume: bool = False, models: list[str] | None = None,
 ) -> dict[str, Any]:  # fmt: skip
-    """Run every (method, seed), write ``out_json`` and ``<stem>-figures/``, track in MLflow.
+    """Run every (method, model, seed), write ``out_json`` and ``<stem>-figures/``, track in
+    MLflow. PILCO-PID runs once per dynamics model in ``models`` (default ``gp-narx``),
+    Bayesian optimization once per seed, with the budget PILCO-PID on GP-NARX (or the first
+    model) used on that seed.
 
-    Each finished (method, seed) is recorded (nested run, registered models) as it finishes
-    and kept in ``<stem>.partial.jsonl`` (:mod:`pipelines.flows.partial`); ``resume`` skips the
-    ones an interrupted run of the same configuration finished.
+    Each finished job is recorded (nested run, registered models) as it finishes and kept in
+    ``<stem>.partial.jsonl`` (:mod:`pipelines.flows.partial`); ``resume`` skips the ones an
+    interrupted run of the same configuration finished.
     """
     import mlflow
 
+    models = models or ["gp-narx"]
     out = Path(out_json)
-    config = {"plant": plant, "seeds": seeds, "methods": methods}
+    config = {"plant": plant, "seeds": seeds, "methods": methods, "models": models}
     experiment = use_tracking_store()
     mark_stale_runs()
-    grid = [(method, seed) for method in methods for seed in seeds]
+    grid: list[tuple[str, str | None, int]] = [
+        (method, model, seed)
+        for method in methods
+        for model in (models if method == "pilco-pid" else [None])
+        for seed in seeds
+    ]
+    budget_model = "gp-narx" if "gp-narx" in models else models[0]
     with resumable_run(
-        out, config | {"max_iterations": max_iterations}, ("method", "seed"), resume=resume,
-        experiment_id=experiment, run_name=f"bench-pilco-pid-{out.stem}",
+        out, config | {"max_iterations": max_iterations}, ("method", "model", "seed"),
+        resume=resume, experiment_id=experiment, run_name=f"bench-pilco-pid-{out.stem}",
     ) as bench:  # fmt: skip
         mlflow.log_params({"plant": plant, "seeds": json.dumps(seeds), "git_commit": git_commit()})
         # Bayesian optimization gets PILCO-PID's budget on the same seed: it is submitted
@@ -389,24 +441,26 @@ def bench_pilco_pid(
         order = sorted(grid, key=lambda k: k[0] != "pilco-pid")
 
         def submit(
-            key: tuple[str, int], done: dict[tuple[str, int], dict[str, Any]], _: str
+            key: tuple[str, str | None, int], done: dict[Any, dict[str, Any]], _: str
         ) -> PrefectFuture[dict[str, Any]] | None:
-            method, seed = key
-            if method == "bayes-opt" and ("pilco-pid", seed) in grid:
-                pilco = done.get(("pilco-pid", seed))
+            method, model, seed = key
+            if method == "bayes-opt" and ("pilco-pid", budget_model, seed) in grid:
+                pilco = done.get(("pilco-pid", budget_model, seed))
                 if pilco is None:
                     return None
                 budget = (pilco["row"]["rollouts"], pilco["row"]["interaction_seconds"])
-                return tune_job.submit(plant, method, seed, store, max_iterations, budget)
-            return tune_job.submit(plant, method, seed, store, max_iterations)
+                return tune_job.submit(plant, method, seed, store, max_iterations, budget, None)
+            return tune_job.submit(plant, method, seed, store, max_iterations, None, model)
 
-        def record(_: tuple[str, int], job: dict[str, Any]) -> dict[str, Any]:
+        def record(_: tuple[str, str | None, int], job: dict[str, Any]) -> dict[str, Any]:
             run_id = _record_job(plant, experiment, bench.parent.info.run_id, job, store)
             return {k: v for k, v in job.items() if k != "hand_over"} | {"run_id": run_id}
 
         in_order = run_jobs(
             bench, order, submit, record,
-            describe=lambda key: f"{key[0]} / seed {key[1]}", outcome=_job_line,
+            describe=lambda key: " / ".join([key[0], *([key[1]] if key[1] else []),
+                                             f"seed {key[2]}"]),
+            outcome=_job_line,
         )  # fmt: skip
         records = [in_order[order.index(key)] for key in grid]
         rows = [r["row"] | {"run_id": r["run_id"]} for r in records]
@@ -417,7 +471,10 @@ def bench_pilco_pid(
             "config": config,
         }
         outputs = [s.name for s in make_plant(plant).outputs]
-        figures = {"cost.html": cost_figure(records)}
+        figures = {
+            "cost.html": cost_figure(records),
+            "cost-by-model.html": model_cost_figure(records),
+        }
         pilco = [r for r in records if r["row"]["method"] == "pilco-pid" and r["bands"]]
         if pilco:
             figures["prediction.html"] = band_figure(pilco[0], outputs)
@@ -428,11 +485,11 @@ def bench_pilco_pid(
 def run_benchmark(
     plant: str, seeds: list[int], out_json: str, store: str, methods: list[str],
     max_iterations: int = 8, *, runner: Runner = "sequential", workers: int = 2,
-    resume: bool = False,
+    resume: bool = False, models: list[str] | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """:func:`bench_pilco_pid` on the chosen task runner."""
     configured = bench_pilco_pid.with_options(task_runner=task_runner(runner, workers))
     result: dict[str, Any] = configured(
-        plant, seeds, out_json, store, methods, max_iterations, resume
+        plant, seeds, out_json, store, methods, max_iterations, resume, models
     )
     return result

@@ -20,19 +20,27 @@ def test_benchmark_rows_figures_store_and_runs(tmp_path: Path, own_tracking_stor
 
     out, store = tmp_path / "pid.json", tmp_path / "store"
     command = ["bench", "pilco-pid", "--plant", "double-integrator", "--seeds", "1",
-               "--iterations", "4", "--json", str(out), "--store", str(store)]  # fmt: skip
+               "--iterations", "4", "--models", "gp-narx,msgp", "--json", str(out),
+               "--store", str(store)]  # fmt: skip
     printed = CliRunner().invoke(app, command)
     assert printed.exit_code == 0, printed.output
     result = json.loads(out.read_text())
+    assert [(s["method"], s["model"]) for s in result["summary"]] == [
+        ("pilco-pid", "gp-narx"), ("pilco-pid", "msgp"), ("bayes-opt", None),
+    ]  # fmt: skip
     for s in result["summary"]:  # what it prints is the summary it wrote
+        label = s["method"] + (f" ({s['model']})" if s["model"] else "")
         line = (
-            f"{s['method']}: {s['successes']}/1 seeds succeeded; over all seeds (a failure with "
+            f"{label}: {s['successes']}/1 seeds succeeded; over all seeds (a failure with "
             f"its budget) rollouts {s['rollouts_mean']:.1f} ({s['rollouts_std']:.1f}), "
             f"interaction s {s['interaction_seconds_mean']:.1f} (0.0)"
         )
         assert line in printed.output
-    rows = {r["method"]: r for r in result["rows"]}
+    rows = {r["method"]: r for r in result["rows"] if r["model"] != "msgp"}
     pilco = rows["pilco-pid"]
+    # on MSGP every iteration says which model validation kept, on what scores
+    on_msgp = result["curves"][[r["model"] for r in result["rows"]].index("msgp")]
+    assert all("validation chose" in c["note"] for c in on_msgp), on_msgp
     assert pilco["success"] and pilco["rollouts_to_success"] == 4 + pilco["iterations"]
     assert set(pilco["final_gains"]) == {"Kp", "Kd"} and pilco["interaction_seconds"] > 0
     assert rows["bayes-opt"]["rollouts_to_success"] is not None
@@ -42,16 +50,20 @@ def test_benchmark_rows_figures_store_and_runs(tmp_path: Path, own_tracking_stor
     figures = tmp_path / "pid-figures"
     assert (figures / "cost.html").stat().st_size > 1000
     assert (figures / "prediction.html").stat().st_size > 1000
-    assert assert_pages_self_contained(tmp_path) == 4  # the two written and the two logged
+    assert "msgp predicted" in (figures / "cost-by-model.html").read_text()
+    assert assert_pages_self_contained(tmp_path) == 6  # the three written and logged
     assert list_datasets(store) == [
-        "double-integrator-bayes-opt-seed1", "double-integrator-pilco-pid-seed1",
+        "double-integrator-bayes-opt-seed1", "double-integrator-pilco-pid-msgp-seed1",
+        "double-integrator-pilco-pid-seed1",
     ]  # fmt: skip
     stored = read_dataset(store, "double-integrator-pilco-pid-seed1")
     assert len(stored.experiments) == pilco["rollouts_to_success"]  # every rollout kept
     runs = mlflow.search_runs(
         filter_string="tags.plant = 'double-integrator'", search_all_experiments=True
     )
-    assert sorted(runs["tags.method"]) == ["bayes-opt", "pilco-pid"]
+    assert sorted(zip(runs["tags.method"], runs["tags.model"], strict=True)) == [
+        ("bayes-opt", "none"), ("pilco-pid", "gp-narx"), ("pilco-pid", "msgp"),
+    ]  # fmt: skip
     assert runs["metrics.interaction_seconds"].notna().all()
 
 
