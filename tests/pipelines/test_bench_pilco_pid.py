@@ -157,14 +157,20 @@ def test_a_model_for_other_channels_or_another_period_is_refused() -> None:
 def test_the_summary_counts_every_seed_a_failure_with_its_budget() -> None:
     from pipelines.flows.bench_pilco_pid import summarize
 
+    def row(method: str, model: str | None, success: bool, rollouts: int, seconds: float) -> dict:
+        return {"method": method, "model": model, "success": success, "rollouts": rollouts,
+                "interaction_seconds": seconds}  # fmt: skip
+
     rows = [
-        {"method": "pilco-pid", "success": True, "rollouts": 7, "interaction_seconds": 40.0},
-        {"method": "pilco-pid", "success": False, "rollouts": 12, "interaction_seconds": 70.0},
-        {"method": "bayes-opt", "success": False, "rollouts": 12, "interaction_seconds": 9.0},
+        row("pilco-pid", "gp-narx", True, 7, 40.0),
+        row("pilco-pid", "msgp", True, 5, 30.0),
+        row("pilco-pid", "gp-narx", False, 12, 70.0),
+        row("bayes-opt", None, False, 12, 9.0),
     ]
-    pilco, bo = summarize(rows)
+    pilco, msgp, bo = summarize(rows)  # per method and model
+    assert msgp["seeds"] == 1 and msgp["rollouts_mean"] == 5.0
     assert pilco == {
-        "method": "pilco-pid", "seeds": 2, "successes": 1, "success_rate": 0.5,
+        "method": "pilco-pid", "model": "gp-narx", "seeds": 2, "successes": 1, "success_rate": 0.5,
         "rollouts_mean": 9.5, "rollouts_std": 2.5,
         "interaction_seconds_mean": 55.0, "interaction_seconds_std": 15.0,
     }  # fmt: skip
