@@ -106,3 +106,40 @@ def test_the_held_plant_returns_the_mean_of_its_interval() -> None:
         still.reset(np.zeros(4))
         samples.append(still.step(np.zeros(1))[0][0])
     assert np.std(samples) == pytest.approx(0.0005, rel=0.15)
+
+
+def test_msgp_in_the_loop_replays_each_rollout_under_its_pid_or_keeps_the_gp_narx(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``fit_dynamics(model="msgp")`` hands MSGP each PID rollout with the feedback that
+    drove it (the random ones with none), and a diverged MSGP training leaves PILCO-PID's
+    GP-NARX of all rollouts, saying so."""
+    import policies.pilco_pid as loop
+    from sysid.msgp import MSGP
+
+    plant = HeldPlant(make_plant("double-integrator", seed=1), CONFIG.hold)
+    rollouts = loop.random_rollouts(plant, CONFIG)
+    gains = np.array([2.0, 1.5])
+    controller = loop.PIDController(CONFIG.structure, gains, plant.dt, CONFIG.error_index)
+    rollouts.append(loop.run_episode(plant, controller))
+    feedbacks = [None] * (len(rollouts) - 1) + [
+        loop.rollout_feedback(gains, CONFIG, plant.dt, 1, plant.command_limit)
+    ]
+    seen: dict[str, object] = {}
+
+    def diverging(self: MSGP, recordings: list, *, policies: list, callback: object = None) -> None:
+        seen["policies"] = policies
+        raise FloatingPointError("MSGP training diverged at step 3")
+
+    monkeypatch.setattr(MSGP, "fit", diverging)
+    model = loop.fit_dynamics(rollouts, CONFIG, feedbacks, "msgp")
+    handed = seen["policies"]
+    assert isinstance(handed, list) and len(handed) == len(feedbacks)  # all long enough here
+    assert all(a is b for a, b in zip(handed, feedbacks, strict=True))
+    assert model.target == "change" and model.fit_note is not None
+    assert "MSGP training failed (MSGP training diverged at step 3); gp-narx kept" in model.fit_note
+    reference = loop.fit_dynamics(rollouts, CONFIG)  # the same GP-NARX, trained on all
+    assert model.posterior is not None and reference.posterior is not None
+    torch.testing.assert_close(model.posterior.beta, reference.posterior.beta)
+    with pytest.raises(ValueError, match="unknown dynamics model 'arx'"):
+        loop.fit_dynamics(rollouts, CONFIG, feedbacks, "arx")
