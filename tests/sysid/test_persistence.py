@@ -25,7 +25,9 @@ SMALL_BUDGET = {
 
 
 @pytest.mark.parametrize("name", MODEL_NAMES)
-def test_round_trip_predicts_identically(name: str, tmp_path: Path) -> None:
+def test_round_trip_predicts_identically(
+    name: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     dataset = build_dataset("synthetic3", load_catalog(CATALOG)["synthetic3"], RAW)
     spec = ModelSpec.for_dataset(dataset, name, seed=3, options=SMALL_BUDGET[name])
     model = spec.build()
@@ -33,13 +35,18 @@ def test_round_trip_predicts_identically(name: str, tmp_path: Path) -> None:
     save_model(TrainedModel(spec, model), tmp_path / "model")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model"]  # no temporary left
     legacy = np.random.get_state()[1].copy()  # noqa: NPY002 -- the global one must stay
-    generators = torch.get_rng_state(), legacy, random.getstate()
+    generators = torch.get_rng_state(), legacy
+    # ``random``'s state is watched by its setters: threads that earlier tests left (Dask,
+    # Prefect) draw from it at any time, so comparing its state was flaky under xdist
+    reseeded: list[str] = []
+    for setter in ("seed", "setstate"):
+        monkeypatch.setattr(random, setter, lambda *_, _name=setter, **__: reseeded.append(_name))
     loaded = load_model(tmp_path / "model")
     loaded_predictions = predict_test(loaded.model, dataset)
     # a benchmark loads one job's model while the next job trains on the global generators
     assert torch.equal(torch.get_rng_state(), generators[0])
     assert np.array_equal(np.random.get_state()[1], generators[1])  # noqa: NPY002
-    assert random.getstate() == generators[2]
+    assert reseeded == []
     assert loaded.spec == spec
     for before, after in zip(predict_test(model, dataset), loaded_predictions, strict=True):
         np.testing.assert_array_equal(before.mean, after.mean)
