@@ -65,7 +65,7 @@ from sysid.gp.fused_simulation import fused_free_simulation, supports
 from sysid.gp.local_params import LocalParamModule
 from sysid.gp.sparse import Callback
 from sysid.narx import GPNARX, gp_step
-from sysid.recorded_loops import Policy, Segment, policy_memory, predict_segments, segment_loops
+from sysid.recorded_loops import Policy, Segment, policy_memories, predict_segments, segment_loops
 from sysid.simulate import Predictive, Recording, Step, free_simulation
 
 Policies = list[Policy | None] | None
@@ -399,8 +399,10 @@ class MSGP(LocalParamModule):
             starts = list(range(0, steps - length + 1, length - lag))
             if starts[-1] != steps - length:
                 starts.append(steps - length)
+            # before each stretch's first predicted command, at t = start + L - 1
+            memories = None if policy is None else policy_memories(policy, y[: starts[-1] + lag])
             for start in starts:
-                memory = None if policy is None else policy_memory(policy, y[: start + lag - 1])
+                memory = None if memories is None else memories[start + lag - 1]
                 end = start + length
                 out.append((u[start:end], y[start:end], policy, memory))
         return out
@@ -618,7 +620,7 @@ class MSGP(LocalParamModule):
         starts from ``y_init``, :data:`Policy`).
         """
         segment = (u, y_init, policy, None if policy is None else
-                   policy_memory(policy, y_init[: self.lag - 1]))  # fmt: skip
+                   policy_memories(policy, y_init[: self.lag - 1])[-1])  # fmt: skip
         if self.selected == "gp-narx" and self.narx is not None:
             return narx_predictions(self.narx, [segment], None)[0]
         with torch.no_grad():

@@ -27,7 +27,7 @@ only enters the first command, which is the recording's)."""
 Segment = tuple[Tensor, Tensor, Policy | None, Tensor | None]
 """A stretch to predict: inputs ``(T, Du)``, outputs ``(T, Dy)`` (at least the first ``L``),
 the policy that produced them and its memory ``(M,)`` before the command at ``t = L - 1``
-(:func:`policy_memory`), or ``None`` for both (open loop)."""
+(:func:`policy_memories`), or ``None`` for both (open loop)."""
 
 
 def _check_constant(policy: Policy) -> None:
@@ -37,15 +37,16 @@ def _check_constant(policy: Policy) -> None:
         raise ValueError("a recording's policy must be one linear feedback, not scheduled")
 
 
-def policy_memory(policy: Policy, y: Tensor) -> Tensor:
-    """The policy's memory ``c`` ``(M,)`` after it has seen the outputs ``y`` ``(t, Dy)``:
-    ``c_t = A_c c_{t-1} + A_y y_t + a`` from ``c = 0`` (:data:`Policy`)."""
+def policy_memories(policy: Policy, y: Tensor) -> Tensor:
+    """The policy's memory ``c`` after each prefix of the outputs ``y`` ``(t, Dy)``:
+    ``(t + 1, M)``, row ``k`` after ``y[:k]``, by ``c_t = A_c c_{t-1} + A_y y_t + a`` from
+    ``c = 0`` (:data:`Policy`)."""
     _check_constant(policy)
-    memory = y.new_zeros(policy.memory_dim)
+    memories = [y.new_zeros(policy.memory_dim)]
     for row in y:
-        memory = policy.memory_transition @ memory + policy.memory_input @ row
-        memory = memory + policy.memory_offset
-    return memory
+        memory = policy.memory_transition @ memories[-1] + policy.memory_input @ row
+        memories.append(memory + policy.memory_offset)
+    return torch.stack(memories)
 
 
 def segment_loops(

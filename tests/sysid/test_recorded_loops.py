@@ -15,7 +15,7 @@ from sysid.closed_loop import LinearFeedback
 from sysid.gp import GPPosterior
 from sysid.msgp import MSGP
 from sysid.narx import GPNARX
-from sysid.recorded_loops import Segment, policy_memory, segment_loops
+from sysid.recorded_loops import Segment, policy_memories, segment_loops
 from sysid.simulate import Predictive, free_simulation
 
 F64 = torch.float64
@@ -74,7 +74,7 @@ def stretch(
     before it (``L = 2``)."""
     lag = 2
     return (u[start : start + length], y[start : start + length], policy,
-            policy_memory(policy, y[: start + lag - 1]))  # fmt: skip
+            policy_memories(policy, y[: start + lag - 1])[-1])  # fmt: skip
 
 
 def predict(model: GPNARX, segments: list[Segment]) -> list[Predictive]:
@@ -103,6 +103,15 @@ def test_a_model_that_is_the_plant_predicts_each_stretch_exactly_under_its_pid()
     for segment, batched in zip(segments, predictions, strict=True):
         alone = predict(model, [segment])[0]
         torch.testing.assert_close(alone.mean, batched.mean, rtol=1e-12, atol=1e-12)
+    # MSGP cuts the same stretches (window 18: starts 0, 18 and the last, 20) with the same
+    # memories, from one pass over each recording
+    cut = MSGP(2, 2, window=18).segments([r for r, _ in runs], [p for _, p in runs])
+    assert len(cut) == 6
+    for (u_cut, _, _, memory_cut), start in zip(cut[:3], (0, 18, 20), strict=True):
+        _, _, _, memory_then = stretch(*runs[0][0], start, 20, runs[0][1])
+        assert memory_cut is not None and memory_then is not None
+        torch.testing.assert_close(memory_cut, memory_then, rtol=0, atol=0)
+        assert torch.equal(u_cut, runs[0][0][0][start : start + 20])
     u, y, policy, memory = segments[1]
     assert memory is not None and float(memory.abs().max()) > 1e-3
     forgotten = predict(model, [(u, y, policy, torch.zeros_like(memory))])[0]
