@@ -160,7 +160,8 @@ class LinearFeedback:
     (module docstring); ``f`` and ``a`` may vary with the step (a time-varying goal)."""
 
     memory_gain: Tensor
-    """``F_c``, ``(Du, M)``."""
+    """``F_c``, ``(Du, M)``, or per loop of a batch ``(K, Du, M)`` (each loop its own gains,
+    :func:`sysid.recorded_loops.segment_loops`)."""
     output_gain: Tensor
     """``F_y``, ``(Du, Dy)``, or per step ``(H, Du, Dy)`` or ``(K, H, Du, Dy)`` (errors in a
     frame that moves with a time-varying goal)."""
