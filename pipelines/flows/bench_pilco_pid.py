@@ -237,12 +237,12 @@ def cost_figure(jobs: list[dict[str, Any]]) -> go.Figure:
         if job["row"]["method"] != "pilco-pid":
             continue
         k = [c["iteration"] for c in job["curve"]]
-        seed = f"{job['row'].get('model') or 'gp-narx'} seed {job['row']['seed']}"
+        label = f"{job['row'].get('model') or 'gp-narx'} seed {job['row']['seed']}"
         figure.add_trace(
             go.Scatter(
                 x=k,
                 y=[c["predicted_cost"] for c in job["curve"]],
-                name=f"{seed} predicted",
+                name=f"{label} predicted",
                 line={"dash": "dash"},
             )
         )
@@ -250,7 +250,7 @@ def cost_figure(jobs: list[dict[str, Any]]) -> go.Figure:
             go.Scatter(
                 x=k,
                 y=[c["experienced_cost"] for c in job["curve"]],
-                name=f"{seed} experienced",
+                name=f"{label} experienced",
             )
         )
     figure.update_layout(
