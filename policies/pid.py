@@ -151,8 +151,8 @@ def pid_feedback(
         error_index: the controlled outputs (``De``).
         output_dim: ``Dy``.
         dt: controller period, s.
-        goal: desired controlled outputs per step, ``(H, De)``, or per loop of a batch
-            ``(K, H, De)``.
+        goal: desired controlled outputs, ``(De,)`` for every step (a feedback that is the
+            same at every step), ``(H, De)`` per step, or per loop of a batch ``(K, H, De)``.
         limit: command limits ``(Du,)``, or ``None``.
         error_map: ``P`` per step, ``(H, De, Dy)`` or ``(K, H, De, Dy)``: errors in a frame
             that moves with the goal (a race car's lateral error is the normal of the

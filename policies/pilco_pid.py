@@ -18,7 +18,6 @@ commands to its limits, and the prediction propagates that clip.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -223,11 +222,10 @@ def rollout_feedback(theta: NDArray[np.float64], config: PilcoPidConfig, dt: flo
                      output_dim: int, limit: NDArray[np.float64]) -> LinearFeedback:  # fmt: skip
     """The PID ``theta`` that drove a rollout, as the loop MSGP's training replays: eqs.
     35-41 with the zero goal, clipped at the plant's ``limit``, the same at every step."""
-    loop = pid_feedback(
+    return pid_feedback(
         config.structure, torch.as_tensor(theta, dtype=F64), config.error_index, output_dim, dt,
-        torch.zeros(1, len(config.error_index), dtype=F64), torch.as_tensor(limit, dtype=F64),
+        torch.zeros(len(config.error_index), dtype=F64), torch.as_tensor(limit, dtype=F64),
     )  # fmt: skip
-    return dataclasses.replace(loop, offset=loop.offset[0], memory_offset=loop.memory_offset[0])
 
 
 DYNAMICS_STRUCTURE = {"target": "change", "linear": True, "standardize": True}

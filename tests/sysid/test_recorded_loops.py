@@ -4,8 +4,6 @@ them with PILCO-PID's model structure."""
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pyro
 import torch
@@ -62,9 +60,8 @@ def pid_recording(
 
 def constant_pid(gains: list[float]) -> LinearFeedback:
     """The PID as a feedback that is the same at every step (a zero goal)."""
-    loop = pid_feedback(PID, torch.tensor(gains, dtype=F64), (0,), 1, DT,
-                        torch.zeros(1, 1, dtype=F64), torch.tensor([LIMIT], dtype=F64))  # fmt: skip
-    return dataclasses.replace(loop, offset=loop.offset[0], memory_offset=loop.memory_offset[0])
+    return pid_feedback(PID, torch.tensor(gains, dtype=F64), (0,), 1, DT,
+                        torch.zeros(1, dtype=F64), torch.tensor([LIMIT], dtype=F64))  # fmt: skip
 
 
 def stretch(
