@@ -30,8 +30,8 @@ def test_the_realized_acceleration_lags_the_command() -> None:
 
 
 def test_the_latent_drive_waits_out_its_delay_then_overshoots() -> None:
-    """A 1 m/s^2 step: nothing moves for the 100 ms dead time, the underdamped drive (3 Hz,
-    damping 0.2: 53 % overshoot in theory) then overshoots the command, and it settles on
+    """A 1 m/s^2 step: nothing moves for the 40 ms dead time, the underdamped drive (5 Hz,
+    damping 0.15: 62 % overshoot in theory) then overshoots the command, and it settles on
     the command within 3 s."""
     plant = make_plant("cartpole-latent", seed=0)
     plant.reset(np.zeros(4))
@@ -41,8 +41,9 @@ def test_the_latent_drive_waits_out_its_delay_then_overshoots() -> None:
         plant.step(np.array([1.0]))
         velocities.append(plant.state[2])
     acceleration = np.diff(velocities) / plant.dt
-    assert np.abs(acceleration[:10]).max() < 1e-6  # 10 periods of 10 ms: the delay
-    assert 1.4 < acceleration.max() < 1.6
+    assert np.abs(acceleration[:4]).max() < 1e-6  # 4 periods of 10 ms: the delay
+    assert acceleration[5] > 1e-3
+    assert 1.5 < acceleration.max() < 1.7
     assert 0.97 < acceleration[-50:].mean() < 1.03
 
 
