@@ -1,5 +1,6 @@
 """How well PILCO-PID's one-step GP-NARX predicts a plant it was fitted on: its one-step
-error against its free-simulation error on white-noise rollouts it has not seen.
+error against its free-simulation error on white-noise rollouts it has not seen; and how
+many PIDs of the cart-pole problem's structure balance the plant at all (its PID reach).
 
 A plant with hidden dynamics (a delay, an actuator's own states) shows a free-simulation
 error far above what its one-step error suggests: training on one-step errors fits the
@@ -17,10 +18,15 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from policies.pid import PIDController
 from policies.pilco_pid import HeldPlant, default_config, fit_dynamics, random_rollouts
-from policies.plants import make_plant
+from policies.plants import make_plant, plant_variant, run_episode
 
 TEST_SEED_OFFSET = 1000
+CARTPOLES = ("cartpole-lag", "cartpole-latent")
+REACH_BOX = ((-5.0, 0.0), (-0.5, 0.5), (-3.0, 0.5), (-80.0, -5.0), (-10.0, 0.0))
+"""Where :func:`pid_reach` draws ``(Kp_x, Ki_x, Kd_x, Kp_theta, Kd_theta)`` from, uniformly:
+a box around every gain PILCO-PID found on cartpole-lag (``bench/pilco-pid*.json``)."""
 """The held-out rollouts come from the plant and the white noise of ``seed + 1000``."""
 
 
@@ -75,3 +81,44 @@ def prediction_errors(plant_name: str, seed: int) -> PredictionErrors:
         rmse(one_step), rmse(free), [len(r.t) for r in train], [len(r.t) for r in test],
         fit_seconds,
     )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class PidReach:
+    """Random PIDs of the cart-pole problem on one plant seed."""
+
+    samples: int
+    balanced: int
+    """How many held the pole within the limits for the whole episode."""
+    longest_seconds: float
+    median_seconds: float
+    """Of the episodes' lengths (a balanced one lasts the episode)."""
+    example: list[float] | None
+    """The first balanced gains, ``(Kp_x, Ki_x, Kd_x, Kp_theta, Kd_theta)``."""
+
+
+def pid_reach(plant_name: str, seed: int, samples: int = 400) -> PidReach:
+    """Draw ``samples`` gains from :data:`REACH_BOX` (seeded by ``seed``) and run each once
+    on the plant of ``seed``, at PILCO-PID's controller rate: a plant with few balancing
+    PIDs leaves a policy search little to find, however good its model.
+
+    Raises:
+        ValueError: for a plant other than a cart-pole (:data:`CARTPOLES`) or its variant.
+    """
+    if plant_variant(plant_name)[0] not in CARTPOLES:
+        raise ValueError(f"PID reach is measured on {' and '.join(CARTPOLES)}, not '{plant_name}'")
+    config = default_config(plant_name, seed)
+    held = HeldPlant(make_plant(plant_name, seed), config.hold)
+    low, high = np.array(REACH_BOX).T
+    rng = np.random.default_rng(seed)
+    seconds, example = [], None
+    for _ in range(samples):
+        gains = low + (high - low) * rng.random(len(low))
+        rollout = run_episode(
+            held, PIDController(config.structure, gains, held.dt, config.error_index)
+        )
+        seconds.append(rollout.seconds)
+        if example is None and rollout.seconds >= held.episode_seconds - held.dt / 2:
+            example = gains.tolist()
+    balanced = sum(s >= held.episode_seconds - held.dt / 2 for s in seconds)
+    return PidReach(samples, int(balanced), max(seconds), float(np.median(seconds)), example)

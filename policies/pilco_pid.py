@@ -30,6 +30,7 @@ from torch import Tensor
 
 from policies.cost import saturating_cost
 from policies.pid import PIDController, PIDStructure, pid_feedback
+from policies.plants import plant_variant
 from policies.plants.base import Plant, Rollout, Signal, run_episode, white_noise_rollouts
 from policies.propagation import ClosedLoopPrediction, ClosedLoopSetup, predict
 from sysid.closed_loop import LinearFeedback
@@ -454,11 +455,13 @@ def run_pilco_pid(
 def default_config(plant: str, seed: int = 0) -> PilcoPidConfig:
     """The thesis' problem on ``cartpole-lag`` and ``cartpole-latent`` (Sec. 4.3.1: PID on
     the cart position, PD on the pole angle, eq. 55's Q and R, 25 Hz model, 10 s horizon, 4
-    random rollouts), and a PD on the ``double-integrator`` test plant.
+    random rollouts), and a PD on the ``double-integrator`` test plant; a plant's variants
+    (:func:`policies.plants.plant_variant`) have its problem.
 
     Raises:
-        ValueError: for a plant without a default problem.
+        ValueError: for an unknown plant or one without a default problem.
     """
+    plant = plant_variant(plant)[0]  # a variant has its plant's problem
     if plant in ("cartpole-lag", "cartpole-latent", "inverted-pendulum"):
         from policies.pid import cartpole_structure
 

@@ -159,11 +159,11 @@ def bench_speed_command(
     )  # fmt: skip
 
 
-def _check_pilco_plant(plant: str) -> None:
-    """Refuse a plant that is unknown or has no PILCO-PID problem."""
+def _check_pilco_plant(plant: str, variants: bool = False) -> None:
+    """Refuse a plant that is unknown or has no PILCO-PID problem (:func:`check_plant`)."""
     from policies.pilco_pid import default_config
 
-    check_plant(plant)
+    check_plant(plant, variants)
     try:
         default_config(plant)
     except ValueError as error:
@@ -172,23 +172,32 @@ def _check_pilco_plant(plant: str) -> None:
 
 @bench_app.command("plant-model")
 def bench_plant_model_command(
-    plants: Annotated[str, typer.Option(help="Comma-separated PILCO-PID plants.")] = (
-        "cartpole-lag,cartpole-latent"
-    ),
+    plants: Annotated[
+        str,
+        typer.Option(
+            help="Comma-separated PILCO-PID plants or variants in quotes, such as "
+            "'cartpole-latent[delay_seconds=0.06,damping=0.3]' (the plant's numeric "
+            "keyword arguments)."
+        ),
+    ] = "cartpole-lag,cartpole-latent",
     seeds: Annotated[str, typer.Option(help="A count N (seeds 1..N) or a list '1,2,3'.")] = "5",
+    pid_samples: Annotated[
+        int, typer.Option(min=0, help="Random PIDs run per cart-pole and seed (0: none).")
+    ] = 400,
     json_path: Annotated[Path, typer.Option("--json", help="Output JSON file.")] = Path(
         "bench/plant-model.json"
     ),
 ) -> None:
     """PILCO-PID's GP-NARX, fitted on a plant's white-noise rollouts: its one-step against
-    its free-simulation error on held-out ones; JSON, HTML figure, an MLflow run."""
+    its free-simulation error on held-out ones, and on the cart-poles the share of random
+    PIDs that balance; JSON, HTML figure, an MLflow run."""
     from pipelines.flows.bench_plant_model import bench_plant_model, errors_table
 
     plant_list = split_list(plants)
     for plant in plant_list:
-        _check_pilco_plant(plant)
+        _check_pilco_plant(plant, variants=True)
     check_tracking()
-    result = bench_plant_model(plant_list, parse_seeds(seeds), json_path)
+    result = bench_plant_model(plant_list, parse_seeds(seeds), json_path, pid_samples)
     console.print(errors_table(result["summary"]))
     console.print(
         f"wrote {json_path} and {json_path.with_suffix('.html')}; MLflow run {result['run_id']}",
@@ -353,7 +362,7 @@ def bench_ddopg_command(
 ) -> None:
     """DD-OPG against REINFORCE and SB3 PPO on the same step budget: steps to a return of 95
     on cartpole, final returns, learning curves; JSON, markdown, figures, MLflow runs."""
-    from pipelines.flows.ddopg_variants import ABLATIONS, check_algorithms, split_algorithms
+    from pipelines.flows.ddopg_variants import ABLATIONS, check_algorithms
     from policies.environments import make_env
 
     if ablation is not None:
@@ -363,7 +372,7 @@ def bench_ddopg_command(
             )
         env_list, algo_list = ["cartpole"], ABLATIONS[ablation]
     else:
-        env_list, algo_list = split_list(envs), split_algorithms(algos)
+        env_list, algo_list = split_list(envs), split_list(algos)
     try:
         for name in env_list:
             make_env(name)

@@ -32,12 +32,20 @@ ResumeOption = Annotated[
 ]
 
 
-def check_plant(plant: str) -> None:
-    """Refuse an unknown plant name as a usage error."""
-    from policies.plants import PLANTS
+def check_plant(plant: str, variants: bool = False) -> None:
+    """Refuse an unknown plant, or a variant (:func:`policies.plants.plant_variant`) where
+    ``variants`` is off or the plant refuses its parameters, as a usage error."""
+    from policies.plants import make_plant
 
-    if plant not in PLANTS:
-        raise typer.BadParameter(f"unknown plant '{plant}' (known: {', '.join(PLANTS)})")
+    if not variants and "[" in plant:
+        raise typer.BadParameter(
+            f"plant '{plant}': variants are for measurements (deft bench plant-model); here "
+            "only a plant's name (its datasets and models are named after it)"
+        )
+    try:
+        make_plant(plant)
+    except ValueError as error:
+        raise typer.BadParameter(str(error)) from None
 
 
 def check_runner(runner: str) -> None:
@@ -84,8 +92,18 @@ def use_prefect() -> None:
 
 
 def split_list(text: str | None) -> list[str]:
-    """``"a, b,"`` -> ``["a", "b"]``."""
-    return [item.strip() for item in text.split(",") if item.strip()] if text else []
+    """``"a, b[x=1,y=2],"`` -> ``["a", "b[x=1,y=2]"]``: split at the commas outside
+    ``[...]`` (a variant's settings)."""
+    names, depth, current = [], 0, ""
+    for char in text or "":
+        depth += {"[": 1, "]": -1}.get(char, 0)
+        if char == "," and depth == 0:
+            names.append(current.strip())
+            current = ""
+        else:
+            current += char
+    names.append(current.strip())
+    return [n for n in names if n]
 
 
 def parse_seeds(text: str) -> list[int]:

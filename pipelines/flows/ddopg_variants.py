@@ -146,20 +146,6 @@ def sb3_config(algorithm: str, env: str) -> Sb3Config:
         raise ValueError(f"'{algorithm}': {error}") from None
 
 
-def split_algorithms(text: str) -> list[str]:
-    """Split a comma-separated list at the commas outside ``[...]``."""
-    names, depth, current = [], 0, ""
-    for char in text:
-        depth += {"[": 1, "]": -1}.get(char, 0)
-        if char == "," and depth == 0:
-            names.append(current.strip())
-            current = ""
-        else:
-            current += char
-    names.append(current.strip())
-    return [n for n in names if n]
-
-
 def check_algorithms(algorithms: list[str], envs: list[str]) -> None:
     """Raise ``ValueError`` for a name that is neither an algorithm nor a variant of one on
     every environment of ``envs``."""

@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 from pipelines.cli import app
 from pipelines.flows.bench_pilco_pid import bench_pilco_pid
 from sysid.data import list_datasets, read_dataset, stored_sha256
+from tests.console import unboxed
 from tests.pages import assert_pages_self_contained
 
 
@@ -311,3 +312,11 @@ def test_a_benchmark_model_of_no_rollouts_or_without_a_one_step_gp_is_refused(
     for model, message in refusals.items():
         with pytest.raises(ValueError, match=re.escape(message)):
             load_registered_dynamics(f"models:/synthetic3-{model}@champion", str(store))
+
+
+def test_a_plant_variant_is_refused_where_names_are_built_from_the_plant(tmp_path: Path) -> None:
+    out = tmp_path / "latent.json"
+    variant = "cartpole-latent[damping=0.3]"
+    result = CliRunner().invoke(app, ["bench", "pilco-pid", "--plant", variant, "--json", str(out)])
+    assert result.exit_code == 2 and "variants are for measurements" in unboxed(result.output)
+    assert not out.exists()

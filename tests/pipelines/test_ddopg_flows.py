@@ -14,12 +14,12 @@ import pytest
 from typer.testing import CliRunner
 
 from pipelines.cli import app
+from pipelines.cli.common import split_list
 from pipelines.flows.bench_ddopg import bench_ddopg, ratio_lines, ratios, run_benchmark, summarize
 from pipelines.flows.ddopg_variants import (
     check_algorithms,
     ddopg_config,
     sb3_config,
-    split_algorithms,
 )
 from pipelines.flows.train_ddopg import load_registered, train_ddopg
 from policies.ddopg import rollout
@@ -114,7 +114,7 @@ def test_the_summary_counts_every_seed() -> None:
 
 
 def test_variants_parse_and_bad_names_are_refused() -> None:
-    names = split_algorithms("ddopg,ddopg[n_max=5,optimizer_steps=1],ppo")
+    names = split_list("ddopg,ddopg[n_max=5,optimizer_steps=1],ppo")
     assert names == ["ddopg", "ddopg[n_max=5,optimizer_steps=1]", "ppo"]
     config = ddopg_config(names[1])
     assert (config.n_max, config.optimizer_steps, config.sigma) == (5, 1, 1.0)
@@ -125,7 +125,7 @@ def test_variants_parse_and_bad_names_are_refused() -> None:
         ddopg_config("ddopg[n_max=many]")
     with pytest.raises(ValueError, match="unknown algorithm 'sac'"):
         ddopg_config("sac")
-    assert split_algorithms("ppo[n_steps=512,learning_rate=0.001],trpo[tuned]") == [
+    assert split_list("ppo[n_steps=512,learning_rate=0.001],trpo[tuned]") == [
         "ppo[n_steps=512,learning_rate=0.001]", "trpo[tuned]",
     ]  # fmt: skip
     config = sb3_config("ppo[n_steps=512,learning_rate=0.001,normalize=true]", "cartpole")

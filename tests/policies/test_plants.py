@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from policies.plants import make_plant, run_episode
+from policies.plants import make_plant, plant_variant, run_episode
 from policies.plants.cartpole_lag import CartpoleLag
 from policies.plants.cartpole_latent import CartpoleLatent
 
@@ -52,6 +52,24 @@ def test_the_latent_drive_refuses_impossible_parameters() -> None:
         CartpoleLatent(delay_seconds=0.0625)
     with pytest.raises(ValueError, match="positive natural frequency and damping"):
         CartpoleLatent(damping=0.0)
+
+
+def test_a_variant_names_a_plant_and_its_numeric_parameters() -> None:
+    assert plant_variant("cartpole-lag") == ("cartpole-lag", {})
+    name = "cartpole-latent[delay_seconds=0.06, damping=0.3]"
+    assert plant_variant(name) == ("cartpole-latent", {"delay_seconds": 0.06, "damping": 0.3})
+    plant = make_plant(name, seed=2)
+    assert isinstance(plant, CartpoleLatent)
+    assert (plant.delay_steps, plant.damping, plant.omega) == (60, 0.3, 2 * np.pi * 5.0)
+    for bad, message in [
+        ("cartpole-latent[damping=0.3", r"a variant is written cartpole-latent\[key=value"),
+        ("cartpole-latent[lag=1]", "has no parameter 'lag' .*natural_frequency"),
+        ("cartpole-latent[damping=low]", "damping='low' is not a number"),
+        ("racecar[track=1]", "racecar has no parameter 'track'"),  # not a number
+        ("moon[x=1]", "unknown plant 'moon'"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            make_plant(bad)
 
 
 def test_sensor_noise_and_clipping() -> None:
