@@ -11,14 +11,16 @@ through friction, gear and a low-level controller). Measured as ``cartpole-lag``
 position (1 mm noise) and pole angle (0.3 deg noise) at 100 Hz; the same limits end an
 episode.
 
-The defaults (100 ms dead time, a 3 Hz drive with damping 0.2) are those of a cheap
-belt-driven cart under a PC in the loop: USB or fieldbus latency and a low-level
-controller's cycles give dead times of 20-100 ms, a compliant belt a lightly damped
-resonance of a few hertz. The pole (0.6 m) falls with a time constant of about 0.2 s, so
-the delay is half of it. They were chosen by ``deft bench plant-model`` (docs/policies.md):
-with 60 ms, 4 Hz and damping 0.3 (two seeds) the free-simulation error was no larger than on
-``cartpole-lag``; at these values it is 8 times larger on the cart position and 7 times on
-the pole angle, with a one-step error only 2.2 and 1.4 times larger.
+The defaults (40 ms dead time, a 5 Hz drive with damping 0.15, 62 % overshoot to a step)
+are those of a belt-driven cart under a PC in the loop: USB or fieldbus latency and a
+low-level controller's cycles give dead times of 20-100 ms, a compliant belt a lightly
+damped resonance of a few hertz; the pole (0.6 m) falls with a time constant of about
+0.2 s. They were chosen by ``deft bench plant-model`` (docs/policies.md): of the drives
+measured, the only one whose every plant seed some random PIDs of the thesis' structure
+balance (3.8 % of them, 2.8-5.0 % per seed; cartpole-lag: 16.7 %). At 40 ms and 4 Hz it is
+1.1 %, at 60 ms and 4 Hz 0.3 %, at 100 ms and 3 Hz none: there the one-step GP-NARX's
+free-simulation error is 7-8 times cartpole-lag's, at the defaults about the same (1.3 times
+on the cart position, 0.4 times on the pole angle).
 
 References:
     Doerr (2021), Sec. 4.3.1 and 7.1.4 (Fig. 13 and 24).
