@@ -23,11 +23,11 @@ from policies.pilco_pid import HeldPlant, default_config, fit_dynamics, random_r
 from policies.plants import make_plant, plant_variant, run_episode
 
 TEST_SEED_OFFSET = 1000
+"""The held-out rollouts come from the plant and the white noise of ``seed + 1000``."""
 CARTPOLES = ("cartpole-lag", "cartpole-latent")
 REACH_BOX = ((-5.0, 0.0), (-0.5, 0.5), (-3.0, 0.5), (-80.0, -5.0), (-10.0, 0.0))
 """Where :func:`pid_reach` draws ``(Kp_x, Ki_x, Kd_x, Kp_theta, Kd_theta)`` from, uniformly:
 a box around every gain PILCO-PID found on cartpole-lag (``bench/pilco-pid*.json``)."""
-"""The held-out rollouts come from the plant and the white noise of ``seed + 1000``."""
 
 
 @dataclass(frozen=True)
