@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import plotly.graph_objects as go
+from plotly.subplots import make_subplots
 from rich.console import Group
 from rich.markup import escape
 from rich.progress import Progress
@@ -83,8 +84,14 @@ def measure(plants: list[str], seeds: list[int], pid_samples: int = 400) -> dict
 
 
 def errors_figure(summary: list[dict[str, Any]]) -> go.Figure:
-    """One-step and free-simulation RMSE per plant and output (mean over seeds, bars: std)."""
-    figure = go.Figure()
+    """Above: one-step and free-simulation RMSE per plant and output (mean over seeds, bars:
+    std); below, where measured: the share of random PIDs that balanced (bars: min-max)."""
+    reach = [e for e in summary if "pid_balanced_share" in e]
+    rows = 2 if reach else 1
+    figure = make_subplots(rows=rows, cols=1, vertical_spacing=0.2, subplot_titles=(
+        "RMSE on held-out white-noise rollouts, mean (std) over seeds",
+        "random PIDs that balance the episode, mean (min-max) over seeds",
+    )[:rows])  # fmt: skip
     for key, label in (("one_step_rmse", "one step"), ("free_simulation_rmse", "free simulation")):
         x, y, spread = [], [], []
         for entry in summary:
@@ -92,10 +99,21 @@ def errors_figure(summary: list[dict[str, Any]]) -> go.Figure:
                 x.append(f"{entry['plant']}<br>{signal.name} ({signal.unit})")
                 y.append(entry[f"{key}/{signal.name}"]["mean"])
                 spread.append(entry[f"{key}/{signal.name}"]["std"])
-        figure.add_trace(go.Bar(x=x, y=y, name=label, error_y={"type": "data", "array": spread}))
+        bar = go.Bar(x=x, y=y, name=label, error_y={"type": "data", "array": spread})
+        figure.add_trace(bar, row=1, col=1)
+    figure.update_yaxes(type="log", title_text="RMSE", row=1, col=1)
+    if reach:
+        share = [e["pid_balanced_share"] for e in reach]
+        figure.add_trace(go.Bar(
+            x=[e["plant"] for e in reach], y=[s["mean"] for s in share], name="balancing PIDs",
+            error_y={"type": "data", "symmetric": False,
+                     "array": [s["max"] - s["mean"] for s in share],
+                     "arrayminus": [s["mean"] - s["min"] for s in share]},
+        ), row=2, col=1)  # fmt: skip
+        figure.update_yaxes(tickformat=".0%", title_text="share", row=2, col=1)
     figure.update_layout(
-        title="PILCO-PID's GP-NARX on held-out white-noise rollouts: RMSE, mean (std) over seeds",
-        barmode="group", template="plotly_white", yaxis={"type": "log", "title": "RMSE"},
+        title="PILCO-PID's GP-NARX and the PID structure on each plant",
+        barmode="group", template="plotly_white", height=450 * rows,
     )  # fmt: skip
     return figure
 

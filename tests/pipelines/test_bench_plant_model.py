@@ -57,7 +57,9 @@ def test_a_hidden_drive_shows_in_free_simulation_and_pid_reach(
     assert ratio == pytest.approx(latent["free_simulation_rmse"][0] / latent["one_step_rmse"][0])
     share = summary["cartpole-lag"]["pid_balanced_share"]["mean"]
     assert share == lag["pid_reach"]["balanced"] / 60
-    assert_self_contained(out.with_suffix(".html").read_text(), "plant-model.html")
+    page = out.with_suffix(".html").read_text()
+    assert_self_contained(page, "plant-model.html")
+    assert "random PIDs that balance the episode" in page  # the lower panel
     run = mlflow.get_run(data["run_id"])
     assert mlflow.get_experiment(run.info.experiment_id).name == EXPERIMENT
     assert run.data.metrics["cartpole-lag/pid_balanced_share"] == share
