@@ -34,6 +34,11 @@ def _read_spec(path: Path, expected: str) -> dict[str, Any]:
     return spec
 
 
+OUTPUT_MAP_TENSORS = ("linear", "bias", "gram_inverse")
+"""Saved beside the posterior's fields: the linear part and, with ``linear_variance``, its
+Gram inverse (an older file has none)."""
+
+
 @dataclass(frozen=True)
 class SavedDynamics:
     """A dynamics model with the layout it was trained for."""
@@ -45,12 +50,13 @@ class SavedDynamics:
 
 
 def save_dynamics(saved: SavedDynamics, directory: str | Path) -> Path:
-    """``spec.json`` (layout, jitter) and ``weights.safetensors`` (posterior, W, b)."""
+    """``spec.json`` (layout, jitter) and ``weights.safetensors`` (posterior, W, b, and the
+    linear part's Gram inverse where the model has one)."""
 
     def write(tmp: Path) -> None:
         # packed copies: safetensors refuses strided views (a row of a column-major solution)
         tensors = {
-            (k if k in ("linear", "bias") else f"posterior.{k}"): v.detach().clone().contiguous()
+            (k if k in OUTPUT_MAP_TENSORS else f"posterior.{k}"): v.detach().clone().contiguous()
             for k, v in saved.model.state_tensors().items()
         }
         save_file(tensors, str(tmp / "weights.safetensors"))
@@ -75,7 +81,10 @@ def load_dynamics(directory: str | Path) -> SavedDynamics:
         structure = DYNAMICS_STRUCTURE | spec.get("structure", {})  # none: PILCO-PID's own
         model = GPNARX(layout["history_u"], layout["history_y"], **structure)
         state = {k: tensors[f"posterior.{k}"] for k in GPPosterior.__dataclass_fields__}
-        model.load_state_tensors(state | {k: tensors[k] for k in ("linear", "bias")}, 0, 0)
+        output_map = {k: tensors[k] for k in ("linear", "bias")}  # a file without them: corrupt
+        if "gram_inverse" in tensors:
+            output_map["gram_inverse"] = tensors["gram_inverse"]
+        model.load_state_tensors(state | output_map, 0, 0)
         model.last_jitter = spec["jitter"]
     except (OSError, SafetensorError, KeyError) as error:
         raise ValueError(f"{weights}: unreadable weights: {error}") from error

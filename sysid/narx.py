@@ -42,11 +42,21 @@ def stack_regressors(
 
 
 def gp_step(
-    posterior: GPPosterior, linear: Tensor | None = None, bias: Tensor | None = None
+    posterior: GPPosterior,
+    linear: Tensor | None = None,
+    bias: Tensor | None = None,
+    coefficients: tuple[Tensor, Tensor] | None = None,
 ) -> Step:
     """One-step moments (module :data:`sysid.simulate.Step`) of ``y = L r + b + f(r)``: a GP
     ``f`` and an optional linear part ``L`` ``(Dy, D)``, ``b`` ``(Dy,)``, exact at a Gaussian
-    regressor ``r``: ``Cov(w, y) = Cov(w, r) (L^T + V)`` with ``V`` the moment-matching gain."""
+    regressor ``r``: ``Cov(w, y) = Cov(w, r) (L^T + V)`` with ``V`` the moment-matching gain.
+
+    ``coefficients``: the least-squares part's uncertainty, ``(G^-1, s2)`` with ``G`` the
+    Gram matrix ``(D + 1, D + 1)`` of its design ``[r, 1]`` and ``s2`` ``(Dy,)`` the noise
+    variances; each output's fitted ``[W_d, b_d]`` is then ``N(., s2_d G^-1)``, independent of
+    ``r`` and of ``f``, which adds ``s2_d ([m, 1]^T G^-1 [m, 1] + tr(G^-1_rr S))`` to the
+    variance of output ``d`` at ``r ~ N(m, S)`` and nothing to the mean or cross-covariance.
+    """
 
     matcher = MomentMatcher(posterior)
 
@@ -58,9 +68,25 @@ def gp_step(
         mixed = lin_cov @ mm.input_gain  # Cov(L r, f)
         out_cov = lin_cov @ linear.T + mixed + mixed.mT + mm.cov
         out_mean = mean @ linear.T + mm.mean + (0.0 if bias is None else bias)
+        if coefficients is not None:
+            out_cov = out_cov + torch.diag_embed(coefficient_variance(coefficients, mean, cov))
         return out_mean, out_cov, linear.T + mm.input_gain
 
     return step
+
+
+def coefficient_variance(
+    coefficients: tuple[Tensor, Tensor], mean: Tensor, cov: Tensor | None = None
+) -> Tensor:
+    """The variance the linear part's coefficient uncertainty adds per output (:func:`gp_step`)
+    at regressors of mean ``(B, D)`` and covariance ``(B, D, D)`` (``None``: known), ``(B, Dy)``."""
+    gram_inverse, noise = coefficients
+    design = torch.cat([mean, torch.ones_like(mean[..., :1])], -1)  # (B, D + 1)
+    quadratic = torch.einsum("bi,ij,bj->b", design, gram_inverse, design)
+    if cov is not None:
+        dim = mean.shape[-1]
+        quadratic = quadratic + torch.einsum("ij,bji->b", gram_inverse[:dim, :dim], cov)
+    return quadratic[:, None] * noise
 
 
 class GPNARX:
@@ -81,6 +107,10 @@ class GPNARX:
             command's lengthscales went to 30 standard deviations and its effect to noise).
         standardize: train the GP on standardized regressors and targets and rescale its
             posterior exactly (for recordings in physical units, as PILCO-PID's rollouts).
+        linear_variance: with ``linear``, predictions carry the least-squares part's
+            coefficient uncertainty too (Bayesian linear regression with a flat prior and the
+            GP's noise, :func:`gp_step`); without it, gains that take a loop where no data
+            went are predicted with the residual GP's variance alone.
         seed: seeds the choice of initial inducing inputs.
     """
 
@@ -97,16 +127,22 @@ class GPNARX:
         target: str = "output",
         linear: bool = False,
         standardize: bool = False,
+        linear_variance: bool = False,
         seed: int = 0,
     ) -> None:
         if target not in ("output", "change"):
             raise ValueError(f"target '{target}' is not 'output' or 'change'")
+        if linear_variance and not linear:
+            raise ValueError("linear_variance needs the linear part (linear=True)")
         self.jitter = jitter
         self.target, self.linear, self.standardize = target, linear, standardize
         self.linear_part: Tensor | None = None
         """``W`` ``(Dy, D)`` of the linear part, if any."""
         self.bias: Tensor | None = None
         """``b`` ``(Dy,)``."""
+        self.linear_variance = linear_variance
+        self.gram_inverse: Tensor | None = None
+        """With ``linear_variance``: ``G^-1`` ``(D + 1, D + 1)`` of the linear part's design."""
         self.last_jitter = 0.0
         """Relative jitter the GP's factorization needed in training (reported, never silent)."""
         self.history_u, self.history_y = history_u, history_y
@@ -144,8 +180,12 @@ class GPNARX:
         if self.linear:
             design = torch.cat([x, torch.ones(x.shape[0], 1, dtype=x.dtype)], 1)
             ridge = 1e-8 * x.shape[0] * torch.eye(design.shape[1], dtype=x.dtype)
-            coef = torch.linalg.solve(design.T @ design + ridge, design.T @ target)  # (D + 1, Dy)
+            gram = design.T @ design + ridge
+            coef = torch.linalg.solve(gram, design.T @ target)  # (D + 1, Dy)
             self.linear_part, self.bias = coef[:-1].T.contiguous(), coef[-1]
+            if self.linear_variance:
+                inverse = torch.linalg.inv(gram)
+                self.gram_inverse = (inverse + inverse.T) / 2
             target = target - design @ coef
         x_scale = x.std(0).clamp_min(1e-9) if self.standardize else None
         t_scale = target.std(0).clamp_min(1e-9) if self.standardize else None
@@ -191,7 +231,13 @@ class GPNARX:
         """The one-step moments of the whole model (:func:`gp_step` with :meth:`output_map`)."""
         if self.posterior is None:
             raise RuntimeError("GPNARX.step before fit")
-        return gp_step(self.posterior, *self.output_map())
+        return gp_step(self.posterior, *self.output_map(), self.coefficients())
+
+    def coefficients(self) -> tuple[Tensor, Tensor] | None:
+        """``(G^-1, noise)`` of :func:`gp_step` with ``linear_variance``, else ``None``."""
+        if self.gram_inverse is None or self.posterior is None:
+            return None
+        return self.gram_inverse, self.posterior.noise
 
     def state_tensors(self) -> dict[str, Tensor]:
         """What a trained model is: the fields of its :class:`GPPosterior`."""
@@ -200,15 +246,20 @@ class GPNARX:
         tensors = {k: getattr(self.posterior, k) for k in GPPosterior.__dataclass_fields__}
         if self.linear_part is not None and self.bias is not None:
             tensors |= {"linear": self.linear_part, "bias": self.bias}
+        if self.gram_inverse is not None:
+            tensors["gram_inverse"] = self.gram_inverse
         return tensors
 
     def load_state_tensors(
         self, tensors: dict[str, Tensor], input_dim: int, output_dim: int
     ) -> None:
-        """Restore :meth:`state_tensors` (the dimensions follow from the shapes)."""
+        """Restore :meth:`state_tensors` (the dimensions follow from the shapes; a saved
+        ``gram_inverse`` turns ``linear_variance`` on)."""
         self.posterior = GPPosterior(**{k: tensors[k] for k in GPPosterior.__dataclass_fields__})
         if self.linear:
             self.linear_part, self.bias = tensors["linear"], tensors["bias"]
+            self.gram_inverse = tensors.get("gram_inverse")
+            self.linear_variance = self.gram_inverse is not None
 
     def simulate(
         self, u: Tensor, y_init: Tensor, *, propagation: str = "moment-matching"
@@ -255,4 +306,7 @@ class GPNARX:
         linear, bias = self.output_map()
         if linear is not None:
             mean = mean + x @ linear.T + (0.0 if bias is None else bias)
+        coefficients = self.coefficients()
+        if coefficients is not None:
+            var = var + coefficient_variance(coefficients, x)
         return Predictive(mean=mean, var=var + self.posterior.noise)

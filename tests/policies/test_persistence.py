@@ -63,6 +63,16 @@ def test_dynamics_round_trip_and_corrupt_files(tmp_path: Path) -> None:
     want, got = model.predict_one_step(u, y), loaded.model.predict_one_step(u, y)
     torch.testing.assert_close(got.mean, want.mean, rtol=0, atol=0)
     torch.testing.assert_close(got.var, want.var, rtol=0, atol=0)
+    assert loaded.model.gram_inverse is None and not loaded.model.linear_variance
+    plain_var = want.var
+    # with the linear part's coefficient variance: its Gram inverse travels too
+    root = torch.randn(4, 4, generator=g, dtype=F64)
+    model.gram_inverse, model.linear_variance = root @ root.T + torch.eye(4, dtype=F64), True
+    loaded = load_dynamics(save_dynamics(SavedDynamics(model, layout), tmp_path / "dv"))
+    assert loaded.model.linear_variance and loaded.model.gram_inverse is not None
+    want, got = model.predict_one_step(u, y), loaded.model.predict_one_step(u, y)
+    torch.testing.assert_close(got.var, want.var, rtol=0, atol=0)
+    assert (want.var > plain_var).all()  # the coefficients' share
     folder = tmp_path / "d"
     (folder / "weights.safetensors").write_bytes(b"junk")
     with pytest.raises(ValueError, match=r"weights\.safetensors: unreadable"):

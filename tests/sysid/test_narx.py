@@ -96,3 +96,51 @@ def test_gp_narx_same_seed_same_model() -> None:
         pyro.set_rng_seed(3)
         losses.append(GPNARX(1, 1, num_inducing=20, num_steps=30, seed=3).fit(data))
     assert losses[0] == losses[1]
+
+
+def test_the_linear_parts_coefficient_variance_matches_monte_carlo() -> None:
+    """``linear_variance``: the fitted ``[W_d, b_d]`` are ``N(., s2_d G^-1)`` with ``G`` the
+    design's Gram matrix; at ``r ~ N(m, S)`` the variance they add to output ``d`` is the
+    Monte Carlo variance of ``c r~`` over coefficients and regressors less that of the fitted
+    ``c_hat r~``, i.e. the mean of ``((c - c_hat) r~)^2`` (400,000 draws of both, within
+    1 %), and one step ahead at a known ``r`` it is
+    ``s2_d r~^T G^-1 r~`` exactly."""
+    u, y = linear_system(120, 3, noise=0.05)
+    plain = GPNARX(1, 2, num_inducing=20, num_steps=30, target="change", linear=True, seed=0)
+    model = GPNARX(1, 2, num_inducing=20, num_steps=30, target="change", linear=True,
+                   linear_variance=True, seed=0)  # fmt: skip
+    plain.fit([(u, y)])
+    model.fit([(u, y)])
+    x, _ = regressors(u, y, 1, 2)
+    design = torch.cat([x, torch.ones(len(x), 1, dtype=x.dtype)], 1)
+    assert model.gram_inverse is not None and model.posterior is not None
+    ridge = 1e-8 * len(x) * torch.eye(design.shape[1], dtype=x.dtype)
+    torch.testing.assert_close(model.gram_inverse, torch.linalg.inv(design.T @ design + ridge))
+    noise = model.posterior.noise
+    # one step ahead: the fit is the same, the variance grows by s2 r~^T G^-1 r~
+    with_var, without = model.predict_one_step(u, y), plain.predict_one_step(u, y)
+    torch.testing.assert_close(with_var.mean, without.mean)
+    added = torch.einsum("bi,ij,bj->b", design, model.gram_inverse, design)[:, None] * noise
+    torch.testing.assert_close(with_var.var - without.var, added)
+    # at a Gaussian regressor, against sampled coefficients and regressors
+    mean = torch.tensor([[0.3, -0.2, 0.5]], dtype=torch.float64)
+    root = torch.tensor([[0.2, 0.0, 0.0], [0.1, 0.15, 0.0], [0.0, 0.05, 0.3]], dtype=torch.float64)
+    cov = (root @ root.T)[None]
+    g = torch.Generator().manual_seed(1)
+    n = 400_000
+    r = mean + torch.randn(n, 3, generator=g, dtype=torch.float64) @ root.T
+    r1 = torch.cat([r, torch.ones(n, 1, dtype=torch.float64)], 1)
+    spread = torch.linalg.cholesky(noise[0] * model.gram_inverse)
+    errors = torch.randn(n, 4, generator=g, dtype=torch.float64) @ spread.T  # c - c_hat
+    # Var(c r~) - Var(c_hat r~) = E[((c - c_hat) r~)^2]: c is independent of r, mean c_hat
+    monte_carlo = ((errors * r1).sum(1) ** 2).mean()
+    _, cov_with, _ = model.step()(mean, cov)
+    _, cov_without, _ = plain.step()(mean, cov)
+    closed_form = cov_with[0, 0, 0] - cov_without[0, 0, 0]
+    assert closed_form > 0
+    assert float(closed_form) == pytest.approx(float(monte_carlo), rel=0.01)
+
+
+def test_linear_variance_needs_the_linear_part() -> None:
+    with pytest.raises(ValueError, match="linear_variance needs the linear part"):
+        GPNARX(1, 1, linear_variance=True)
