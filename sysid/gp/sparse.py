@@ -194,7 +194,9 @@ class SparseGP(LocalParamModule):
         Args:
             x: inputs, shape ``(N, D)``.
             y: targets, shape ``(N, E)``.
-            num_steps: L-BFGS iterations (strong Wolfe line search; at most 1.25 evaluations each).
+            num_steps: L-BFGS iterations (strong Wolfe line search) and an evaluation budget of
+                1.25 per iteration, which torch's line search can overrun by one evaluation per
+                optimizer (one, plus one per restart).
             snr_max: if given, PILCO's penalty ``(log(snr) / log(snr_max))^30`` per output on the
                 signal-to-noise ratio ``sigma_f / sigma_n`` keeps the noise from collapsing.
             lengthscale_max: if given, the same penalty on ``l / std(x)`` keeps lengthscales of

@@ -147,7 +147,10 @@ def test_training_that_leaves_the_float_range_restarts_from_the_best_parameters(
         losses = gp.fit(x, y, num_steps=100, snr_max=500.0, lengthscale_max=100.0)
     assert gp.fit_note is not None
     failed = [int(k) for k in re.findall(r"evaluation (\d+)", gp.fit_note)]
-    assert failed and failed == sorted(failed) and failed[-1] < len(losses) <= 125  # the budget
+    assert failed and failed == sorted(failed) and failed[-1] < len(losses)
+    # the budget, 125, which each optimizer's last line search may overrun by one (seen with
+    # one thread: 126 evaluations)
+    assert len(losses) <= 125 + 1 + len(failed)
     for k in failed:  # each restart re-evaluates the best parameters before it, then goes on
         assert losses[k] == pytest.approx(min(losses[:k]), rel=1e-12)
     assert min(losses[failed[-1] :]) <= min(losses[: failed[-1]])
