@@ -81,9 +81,8 @@ def load_dynamics(directory: str | Path) -> SavedDynamics:
         structure = DYNAMICS_STRUCTURE | spec.get("structure", {})  # none: PILCO-PID's own
         model = GPNARX(layout["history_u"], layout["history_y"], **structure)
         state = {k: tensors[f"posterior.{k}"] for k in GPPosterior.__dataclass_fields__}
-        output_map = {k: tensors[k] for k in ("linear", "bias")}  # a file without them: corrupt
-        if "gram_inverse" in tensors:
-            output_map["gram_inverse"] = tensors["gram_inverse"]
+        # a file without the linear part fails in load_state_tensors (KeyError: corrupt)
+        output_map = {k: tensors[k] for k in OUTPUT_MAP_TENSORS if k in tensors}
         model.load_state_tensors(state | output_map, 0, 0)
         model.last_jitter = spec["jitter"]
     except (OSError, SafetensorError, KeyError) as error:
