@@ -26,6 +26,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from types import FrameType
 from typing import TYPE_CHECKING, NoReturn
 
@@ -34,6 +35,8 @@ if TYPE_CHECKING:
 
 GRACE_SECONDS = 2.0
 WATCH_SECONDS = 0.2
+STOP_SECONDS = 1.0
+"""How long a stopped process has between SIGTERM and SIGKILL."""
 
 _interrupted: int | None = None
 _handed_on: int | None = None
@@ -53,20 +56,35 @@ def _spared() -> set[int]:
     return ({state.pid} if state is not None else set()) | set(_watcher_pids)
 
 
-def stop_processes(processes: list[psutil.Process], timeout: float) -> None:
-    """SIGTERM, then SIGKILL for what is still there after ``timeout`` seconds."""
+def _running(process: psutil.Process) -> bool:
+    """Neither gone nor a zombie (a dead process whose parent has not reaped it yet; where
+    the init process does not reap orphans, it never will)."""
     import psutil
 
-    for process in processes:
+    try:
+        return process.is_running() and process.status() != psutil.STATUS_ZOMBIE
+    except psutil.Error:
+        return False
+
+
+def stop_processes(processes: list[psutil.Process], timeout: float) -> None:
+    """SIGTERM, then SIGKILL for what is still running after ``timeout`` seconds."""
+    import psutil
+
+    alive = [p for p in processes if _running(p)]
+    for process in alive:
         with contextlib.suppress(psutil.Error):
             process.terminate()
-    _, alive = psutil.wait_procs(processes, timeout=timeout)
+    deadline = time.monotonic() + timeout
+    while alive and time.monotonic() < deadline:
+        time.sleep(0.02)
+        alive = [p for p in alive if _running(p)]
     for process in alive:
         with contextlib.suppress(psutil.Error):
             process.kill()
 
 
-def stop_children(timeout: float = 1.0) -> None:
+def stop_children(timeout: float = STOP_SECONDS) -> None:
     """Stop every descendant of this process, the shared Prefect server aside."""
     import psutil
 
@@ -201,7 +219,7 @@ def _watch(parent_pid: int) -> None:
             break
     spared = _spared()
     # psutil checks each process' start time, so a recycled pid is never signalled
-    stop_processes([p for p in seen.values() if p.pid not in spared and p.is_running()], 2.0)
+    stop_processes([p for p in seen.values() if p.pid not in spared], STOP_SECONDS)
 
 
 if __name__ == "__main__":

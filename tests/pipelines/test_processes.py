@@ -18,6 +18,7 @@ import psutil
 import pytest
 
 from pipelines.runtime.prefect_server import ensure_prefect_api, read_state
+from pipelines.runtime.processes import STOP_SECONDS, stop_processes
 from tests.conftest import free_port, snapshot, store_with
 
 DEFT = Path(sys.executable).parent / "deft"
@@ -77,6 +78,35 @@ def test_finish_exits_as_the_interpreter_does(tmp_path: Path, code: str, status:
     assert done.stdout.splitlines() == ["worker thread done", "atexit handler ran"]
     assert done.stderr == ("message\n" if code == "message" else "")
     assert (tmp_path / "out.txt").read_text() == "written"
+
+
+UNREAPED = """
+import subprocess, sys, time, signal
+signal.signal(signal.SIGTERM, signal.SIG_IGN)  # as a busy worker might: it needs SIGKILL
+child = subprocess.Popen([sys.executable, "-c", "pass"])  # never waited for: a zombie
+print(child.pid, flush=True)
+time.sleep(60)
+"""
+
+
+def test_stopping_kills_what_ignores_sigterm_and_does_not_wait_on_zombies() -> None:
+    """A zombie is as good as gone (where the init process never reaps orphans, waiting for
+    one lasted the whole grace period), and a process that ignores SIGTERM gets SIGKILL."""
+    stubborn = subprocess.Popen([sys.executable, "-c", UNREAPED], stdout=subprocess.PIPE, text=True)
+    try:
+        assert stubborn.stdout is not None
+        zombie = psutil.Process(int(stubborn.stdout.readline()))
+        _wait_for(lambda: zombie.status() == psutil.STATUS_ZOMBIE, 10, "the zombie")
+        start = time.monotonic()
+        stop_processes([zombie], STOP_SECONDS)
+        assert time.monotonic() - start < 0.2
+        start = time.monotonic()
+        stop_processes([psutil.Process(stubborn.pid)], STOP_SECONDS)
+        assert stubborn.wait(timeout=5) == -signal.SIGKILL
+        assert STOP_SECONDS <= time.monotonic() - start < STOP_SECONDS + 1.0
+    finally:
+        stubborn.kill()
+        stubborn.wait()
 
 
 def test_a_rejected_input_is_one_line_without_a_traceback(tmp_path: Path) -> None:
@@ -166,7 +196,8 @@ def test_a_signal_stops_a_benchmark_within_5_s_and_leaves_no_process(
     assert time.monotonic() - start < 5.0
     assert long_benchmark.returncode == code, err  # what it printed, when it fails
     assert f"interrupted ({signal.Signals(signum).name})" in err and "Traceback" not in err
-    assert _gone_within(children, 2.0) == []
+    # what the command did not stop, its watcher does: SIGTERM, SIGKILL after STOP_SECONDS
+    assert _gone_within(children, STOP_SECONDS + 1.0) == []
     # the benchmark's run ended as an interrupt, not as a failure or still running
     runs = mlflow.search_runs(search_all_experiments=True, output_format="list")
     assert {run.info.status for run in runs} == {"KILLED"}
