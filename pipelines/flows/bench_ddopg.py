@@ -11,7 +11,7 @@ import statistics
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import plotly.graph_objects as go
@@ -77,14 +77,25 @@ class PolicyGradientRow:
     eval_mean_return: float = float("nan")
     """Mean over the evaluation curve (the accumulated average return the thesis tunes its
     baselines' settings for)."""
+    practice_first_return: float | None = None
+    """``ddopg-pretrained``: the first return on the learned simulator (the initial MLP's)."""
+    practice_final_return: float | None = None
+    """``ddopg-pretrained``: the mean of the last 5 returns on the learned simulator; beside
+    ``eval_first_return`` (the same policy on the plant) it measures the simulator's bias."""
 
 
-def train(
-    env_name: str, algorithm: str, seed: int, steps: int
-) -> tuple[LearningCurve, LearningCurve]:
+class JobCurves(NamedTuple):
+    training: LearningCurve
+    evaluations: LearningCurve
+    practice: LearningCurve | None = None
+    """``ddopg-pretrained``: the simulator's learner's curve (simulated steps)."""
+
+
+def train(env_name: str, algorithm: str, seed: int, steps: int) -> JobCurves:
     """One run of ``algorithm`` on a fresh ``env_name`` for ``steps`` environment steps, on one
     torch thread (runs are small; one thread each keeps parallel runs fair): the training
-    episodes' curve and the evaluation curve (:func:`policies.evaluation.default_protocol`)."""
+    episodes' curve, the evaluation curve (:func:`policies.evaluation.default_protocol`) and,
+    for :data:`PRETRAINED`, the curve of its deterministic rollouts on the learned simulator."""
     with one_torch_thread():
         evaluator = Evaluator(env_name, default_protocol(env_name))
         if base_algorithm(algorithm) in SB3:
@@ -97,27 +108,29 @@ def train(
         else:
             agent = Ddopg.fresh(make_env(env_name), ddopg_config(algorithm, env_name), seed)
             curve = agent.train(steps, evaluator=evaluator)
-        return curve, evaluator.curve
+        return JobCurves(curve, evaluator.curve)
 
 
 def _train_pretrained(
     env_name: str, algorithm: str, seed: int, steps: int, evaluator: Evaluator
-) -> tuple[LearningCurve, LearningCurve]:
+) -> JobCurves:
     """:data:`PRETRAINED`: the model's data, then the real learner, both in the real budget
     (the curves start at the data's steps)."""
     settings = pretraining_settings(algorithm)
     trained, data_steps = identify(CartpoleLag(seed), seed, settings["episodes"])
     simulator = learned_env(env_name, trained, CartpoleLag.dt)
     config = ddopg_config("ddopg", env_name)
-    _, agent = pretrained(simulator, make_env(env_name), config, seed, settings["pretrain_steps"])
+    practice, agent = pretrained(
+        simulator, make_env(env_name), config, seed, settings["pretrain_steps"]
+    )
     curve = agent.train(max(steps - data_steps, 1), evaluator=evaluator)
-    return curve.shifted(data_steps), evaluator.curve.shifted(data_steps)
+    return JobCurves(curve.shifted(data_steps), evaluator.curve.shifted(data_steps), practice.curve)
 
 
 @task(task_run_name="{algorithm}-{env_name}-seed{seed}", cache_policy=NO_CACHE)
 def train_job(env_name: str, algorithm: str, seed: int, steps: int) -> dict[str, Any]:
     start = time.perf_counter()
-    curve, evaluations = train(env_name, algorithm, seed, steps)
+    curve, evaluations, practice = train(env_name, algorithm, seed, steps)
     threshold = SUCCESS_RETURN.get(env_name)
     row = PolicyGradientRow(
         env=env_name,
@@ -135,6 +148,8 @@ def train_job(env_name: str, algorithm: str, seed: int, steps: int) -> dict[str,
         eval_steps_to_95=(
             evaluations.steps_to(threshold, window=1) if threshold is not None else None
         ),
+        practice_first_return=practice.returns[0] if practice is not None else None,
+        practice_final_return=(float(practice.smoothed()[-1]) if practice is not None else None),
     )
     return {
         "row": asdict(row),
@@ -316,9 +331,14 @@ def _job_line(record: dict[str, Any]) -> str:
         else f", did not reach {threshold:g}" if reached is None
         else f", reached {threshold:g} after {reached} steps"
     )  # fmt: skip
+    practice = (
+        "" if row.get("practice_final_return") is None
+        else f"; on the learned simulator {row['practice_final_return']:.1f}, the same policy "
+        f"on the plant {row['eval_first_return']:.1f}"
+    )  # fmt: skip
     return (
         f"evaluation return {row['eval_final_return']:.1f} (training episodes "
-        f"{row['final_return']:.1f}){when}; {row['seconds']:.0f} s"
+        f"{row['final_return']:.1f}){when}{practice}; {row['seconds']:.0f} s"
     )
 
 

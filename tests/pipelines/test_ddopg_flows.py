@@ -42,6 +42,7 @@ def test_bench_writes_rows_curves_figures_and_runs(tmp_path: Path, own_tracking_
     for row in rows.values():
         assert row["env_steps"] >= 250 and row["episodes"] >= 5
         assert "steps_to_95" in row and row["first_return"] > 0
+        assert row["practice_first_return"] is None and row["practice_final_return"] is None
     summary = {s["algo"]: s for s in result["summary"]}
     for algo, row in rows.items():  # a seed that never reached 95 counts as its step budget
         assert summary[algo]["steps_to_95_median"] == (row["steps_to_95"] or row["env_steps"])

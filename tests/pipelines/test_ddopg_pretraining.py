@@ -74,6 +74,8 @@ def test_the_benchmark_variant_counts_the_models_data_as_real_steps(
     assert curve["steps"][0] > data_steps  # the first real episode ends after the data
     assert row["env_steps"] >= 400 and row["env_steps"] == curve["steps"][-1]
     assert result["evaluations"][0]["steps"][0] == data_steps  # the practised policy
+    # the practised policy's return on the simulator, beside the same policy's on the plant
+    assert row["practice_first_return"] > 0 and row["practice_final_return"] > 0
 
 
 def test_pretraining_names_are_checked_before_anything_runs() -> None:
