@@ -85,6 +85,8 @@ class PolicyGradientRow:
 
 
 class JobCurves(NamedTuple):
+    """What one run of :func:`train` learned, as learning curves."""
+
     training: LearningCurve
     evaluations: LearningCurve
     practice: LearningCurve | None = None
@@ -149,7 +151,7 @@ def train_job(env_name: str, algorithm: str, seed: int, steps: int) -> dict[str,
             evaluations.steps_to(threshold, window=1) if threshold is not None else None
         ),
         practice_first_return=practice.returns[0] if practice is not None else None,
-        practice_final_return=(float(practice.smoothed()[-1]) if practice is not None else None),
+        practice_final_return=float(practice.smoothed()[-1]) if practice is not None else None,
     )
     return {
         "row": asdict(row),
