@@ -240,22 +240,46 @@ class Ddopg:
         return self.curve
 
 
+Simulator = Callable[[list[Trajectory]], gym.Env[Any, Any]]
+"""``real rollouts so far -> a learned simulator`` (a model fitted on them and on whatever
+data it started from)."""
+
+
 def pretrained(
-    simulator: gym.Env[Any, Any],
+    simulator: Simulator,
     real: gym.Env[Any, Any],
     config: DdopgConfig,
     seed: int,
     steps: int,
     callback: Callback | None = None,
     progress: bool = False,
-) -> tuple[Ddopg, Ddopg]:
-    """DD-OPG on a learned simulator for ``steps`` simulated steps, then a learner on the
-    real environment that starts from the simulator's policy with an empty buffer.
+    rounds: int = 1,
+    round_episodes: int = 5,
+) -> tuple[list[Ddopg], Ddopg]:
+    """DD-OPG on a learned simulator (``simulator([])``) for ``steps`` simulated steps, then
+    a learner on the real environment that starts from the simulator's policy.
 
-    The simulated trajectories stay in the simulator's learner (the first of the pair): the
-    real learner's surrogate is built from real rollouts only, so a model error never
-    weights the estimate of the real return.
+    With ``rounds`` > 1 (Dyna-style refits) ``simulator`` builds a simulator from the real
+    rollouts so far: the real learner runs ``round_episodes`` iterations from the practised
+    policy, the model is refitted with them, and the practice starts again from the real
+    learner's policy on the new simulator, ``rounds`` practices in all (white-noise data
+    alone does not show the model how the closed loop behaves).
+
+    The simulated trajectories stay in the simulators' learners (the first of the pair, one
+    per round): the real learner's surrogate is built from real rollouts only, so a model
+    error never weights the estimate of the real return.
     """
-    practice = Ddopg.fresh(simulator, config, seed)
-    practice.train(steps, callback=callback, progress=progress)
-    return practice, Ddopg(real, config, practice.params.clone(), TrajectoryBuffer(), seed)
+    if rounds < 1 or round_episodes < 1:
+        raise ValueError(f"rounds {rounds} and round_episodes {round_episodes} must be >= 1")
+    agent = Ddopg.fresh(real, config, seed)
+    practices = []
+    for round_index in range(rounds):
+        if round_index:
+            for _ in range(round_episodes):
+                agent.iterate()
+        env = simulator(list(agent.buffer.trajectories))
+        practice = Ddopg(env, config, agent.params.clone(), TrajectoryBuffer(), seed + round_index)
+        practice.train(steps, callback=callback, progress=progress)
+        practices.append(practice)
+        agent.params = practice.params.clone()
+    return practices, agent

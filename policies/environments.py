@@ -19,9 +19,10 @@ import numpy as np
 from gymnasium.wrappers import TimeLimit
 from numpy.typing import NDArray
 
-from policies.plants.base import Plant
+from policies.plants.base import Plant, Rollout
 from policies.plants.cartpole_lag import CartpoleLag
 from policies.plants.learned import LearnedPlant, check_model_fits
+from policies.trajectory_buffer import Trajectory
 from sysid.persistence import TrainedModel
 
 
@@ -84,6 +85,21 @@ class CartpoleLagEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         y, terminated = self.plant.step(np.asarray(action, dtype=np.float64))
         reward = 1.0 - float(y[0] ** 2 / 0.3**2 + y[1] ** 2 / 0.5**2) / 2
         return self._observation(y), reward, terminated, False, {}
+
+
+def plant_rollout(trajectory: Trajectory, plant: Plant) -> Rollout:
+    """A :class:`CartpoleLagEnv` episode as a rollout of its plant: the measurement each
+    observation starts with and the (clipped) command applied after it, so a policy's
+    episodes can train a model like any recording. Termination is not recorded in a
+    trajectory (a rollouts dataset does not use it)."""
+    steps, outputs = len(trajectory.states), len(plant.outputs)
+    limit = plant.command_limit
+    return Rollout(
+        t=np.arange(steps, dtype=np.float64) * plant.dt,
+        u=np.clip(trajectory.actions, -limit, limit),
+        y=trajectory.states[:, :outputs].copy(),
+        terminated=False,
+    )
 
 
 def horizon_of(name: str) -> int:

@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import gymnasium as gym
 import numpy as np
 import plotly.graph_objects as go
 from prefect import flow, task
@@ -27,6 +28,7 @@ from pipelines.flows.ddopg_variants import (
     check_algorithms,
     ddopg_config,
     ddopg_settings,
+    model_options,
     pretraining_settings,
     sb3_config,
 )
@@ -35,13 +37,15 @@ from pipelines.flows.runners import Runner, task_runner
 from pipelines.tracking.liveness import mark_stale_runs, tracked_run
 from pipelines.tracking.store import git_commit, use_tracking_store
 from policies.ddopg import Ddopg, pretrained
-from policies.environments import horizon_of, learned_env, make_env
+from policies.environments import horizon_of, learned_env, make_env, plant_rollout
 from policies.evaluation import Evaluator, default_protocol
 from policies.learning_curve import LearningCurve
+from policies.plants.base import white_noise_rollouts
 from policies.plants.cartpole_lag import CartpoleLag
 from policies.plants.learned import identify
 from policies.reinforce import train_reinforce
 from policies.sb3_baseline import train_sb3
+from policies.trajectory_buffer import Trajectory
 from sysid.reproducible import one_torch_thread
 
 SUCCESS_RETURN = {"cartpole": 95.0, "cartpole-lag": 475.0}
@@ -117,16 +121,31 @@ def _train_pretrained(
     env_name: str, algorithm: str, seed: int, steps: int, evaluator: Evaluator
 ) -> JobCurves:
     """:data:`PRETRAINED`: the model's data, then the real learner, both in the real budget
-    (the curves start at the data's steps)."""
+    (the curves start at the data's steps); a model per round, fitted on the white noise
+    and the real rollouts so far."""
     settings = pretraining_settings(algorithm)
-    trained, data_steps = identify(CartpoleLag(seed), seed, settings["episodes"])
-    simulator = learned_env(env_name, trained, CartpoleLag.dt)
-    config = ddopg_config("ddopg", env_name)
-    practice, agent = pretrained(
-        simulator, make_env(env_name), config, seed, settings["pretrain_steps"]
-    )
-    curve = agent.train(max(steps - data_steps, 1), evaluator=evaluator)
-    return JobCurves(curve.shifted(data_steps), evaluator.curve.shifted(data_steps), practice.curve)
+    plant = CartpoleLag(seed)
+    noise = white_noise_rollouts(plant, settings["episodes"], 1.0, seed)
+    data_steps = sum(len(r.t) for r in noise)
+    options = model_options(settings)
+
+    def simulator(real: list[Trajectory]) -> gym.Env[Any, Any]:
+        # the newest white-noise episode stays the model's held-out recording, as before
+        rollouts = [plant_rollout(t, plant) for t in real] + noise
+        return learned_env(env_name, identify(plant, rollouts, seed, options=options), plant.dt)
+
+    practices, agent = pretrained(
+        simulator, make_env(env_name), ddopg_config("ddopg", env_name), seed,
+        settings["pretrain_steps"], rounds=settings["rounds"],
+        round_episodes=settings["round_episodes"],
+    )  # fmt: skip
+    curve = agent.train(max(steps - data_steps - agent.total_steps, 1), evaluator=evaluator)
+    practice = LearningCurve()
+    for p in practices:
+        offset = practice.steps[-1] if practice.steps else 0
+        for s, r in zip(p.curve.steps, p.curve.returns, strict=True):
+            practice.add(offset + s, r)
+    return JobCurves(curve.shifted(data_steps), evaluator.curve.shifted(data_steps), practice)
 
 
 @task(task_run_name="{algorithm}-{env_name}-seed{seed}", cache_policy=NO_CACHE)

@@ -23,14 +23,19 @@ PRETRAINED = "ddopg-pretrained"
 """DD-OPG that practises on a learned simulator first (:func:`policies.ddopg.pretrained`):
 per seed a PR-SSM of ``episodes`` white-noise episodes of the environment's plant
 (:func:`policies.plants.learned.identify`), ``pretrain_steps`` simulated steps, then the
-real environment; its curves count the model's data as real steps. Written
-``ddopg-pretrained`` (:data:`PRETRAINING`) or
-``ddopg-pretrained[episodes=5,pretrain_steps=2000]``."""
-PRETRAINING = {"episodes": 10, "pretrain_steps": 5_000}
+real environment; with ``rounds`` > 1 the real learner runs ``round_episodes`` iterations,
+the model is refitted with them and the practice repeats. Its curves count the model's data
+as real steps. Written ``ddopg-pretrained`` (:data:`PRETRAINING`) or
+``ddopg-pretrained[episodes=5,pretrain_steps=2000]``; :data:`MODEL_SETTINGS` change the
+PR-SSM's training."""
+PRETRAINING = {"episodes": 10, "pretrain_steps": 5_000, "rounds": 1, "round_episodes": 5}
+MODEL_SETTINGS = {"subtrajectory_length": "subtrajectory_length", "model_steps": "num_steps"}
+"""A setting of the name -> the PR-SSM option it sets; without them the model benchmark's
+(``T_sub`` 100 capped at the median recording, 150 Adam steps)."""
 
 
 def pretraining_settings(algorithm: str) -> dict[str, int]:
-    """``episodes`` and ``pretrain_steps`` of a :data:`PRETRAINED` name.
+    """The :data:`PRETRAINING` and :data:`MODEL_SETTINGS` of a :data:`PRETRAINED` name.
 
     Raises:
         ValueError: for another name, an unknown setting or a value below 1.
@@ -39,15 +44,21 @@ def pretraining_settings(algorithm: str) -> dict[str, int]:
     if base != PRETRAINED or (rest and not rest.endswith("]")):
         raise ValueError(f"'{algorithm}' is not a {PRETRAINED} variant")
     settings = dict(PRETRAINING)
+    known = [*PRETRAINING, *MODEL_SETTINGS]
     for item in filter(None, rest[:-1].split(",")):
         key, _, value = item.partition("=")
-        if key not in PRETRAINING or not value.isdigit() or int(value) < 1:
+        if key not in known or not value.isdigit() or int(value) < 1:
             raise ValueError(
-                f"'{algorithm}': {item!r} is not one of {', '.join(PRETRAINING)} set to a "
+                f"'{algorithm}': {item!r} is not one of {', '.join(known)} set to a "
                 "positive integer"
             )
         settings[key] = int(value)
     return settings
+
+
+def model_options(settings: dict[str, int]) -> dict[str, int]:
+    """The PR-SSM options of :func:`pretraining_settings`' result."""
+    return {option: settings[key] for key, option in MODEL_SETTINGS.items() if key in settings}
 
 
 SB3 = ("ppo", "trpo")

@@ -117,9 +117,9 @@ def train_ddopg(
     lineage: dict[str, Any] = {}
     if pretraining is not None:
         simulator, lineage = load_simulator(pretraining, env)
-        practice, agent = pretrained(
-            simulator, environment, config or default_config(env), seed, pretraining.steps,
-            progress=progress,
+        (practice,), agent = pretrained(
+            lambda _: simulator, environment, config or default_config(env), seed,
+            pretraining.steps, progress=progress,
         )  # fmt: skip
         lineage |= {"pretrain_final_return": float(np.mean(practice.curve.returns[-5:]))}
     elif resume is not None:

@@ -12,14 +12,15 @@ episode ends where the noise-free predicted outputs leave the plant's safety lim
 
 from __future__ import annotations
 
-from typing import Protocol
+from collections.abc import Sequence
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from policies.plants.base import Plant, Signal
-from policies.recording import white_noise_dataset
+from policies.plants.base import Plant, Rollout, Signal
+from policies.recording import rollouts_dataset
 from sysid.evaluate import training_recordings
 from sysid.persistence import ModelSpec, TrainedModel
 from sysid.prssm import PRSSM, SampledDynamics
@@ -111,13 +112,20 @@ class LearnedPlant:
 
 
 def identify(
-    plant: LimitedPlant, seed: int, episodes: int = 10, command_std: float = 1.0, history: int = 4
-) -> tuple[TrainedModel, int]:
-    """A PR-SSM of ``plant`` from white-noise episodes at its own period, with the model
-    benchmark's defaults (``deft record-rollouts`` and ``deft bench sysid`` in one call, for
-    a benchmark job); returns the model and the environment steps its data took."""
-    dataset, rollouts = white_noise_dataset(plant, episodes, command_std, seed, history)
-    spec = ModelSpec.for_dataset(dataset, "prssm", seed)
+    plant: LimitedPlant,
+    rollouts: Sequence[Rollout],
+    seed: int,
+    history: int = 4,
+    options: dict[str, Any] | None = None,
+) -> TrainedModel:
+    """A PR-SSM of ``plant`` trained on its ``rollouts`` (white-noise episodes, a policy's),
+    with the model benchmark's settings changed by ``options`` (``deft record-rollouts`` and
+    ``deft bench sysid`` in one call, for a benchmark job)."""
+    description = f"{len(rollouts)} rollouts, seed {seed}"
+    dataset = rollouts_dataset(
+        f"{plant.name}-rollouts-seed{seed}", plant, list(rollouts), (history, history), description
+    )
+    spec = ModelSpec.for_dataset(dataset, "prssm", seed, options)
     model = spec.build()
     model.fit(training_recordings(dataset))
-    return TrainedModel(spec, model), sum(len(r.t) for r in rollouts)
+    return TrainedModel(spec, model)

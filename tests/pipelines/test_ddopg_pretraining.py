@@ -65,7 +65,8 @@ def test_the_benchmark_variant_counts_the_models_data_as_real_steps(
     from policies.plants.cartpole_lag import CartpoleLag
     from policies.recording import white_noise_dataset
 
-    name = "ddopg-pretrained[episodes=2,pretrain_steps=50]"
+    # two rounds: the model refitted after one real episode
+    name = "ddopg-pretrained[episodes=2,pretrain_steps=50,model_steps=50,rounds=2,round_episodes=1]"
     result = bench_ddopg(["cartpole-lag"], [name], [404], 400, str(tmp_path / "b.json"))
     (row,) = result["rows"]
     _, rollouts = white_noise_dataset(CartpoleLag(404), 2, 1.0, 404, 4)  # the job's data
@@ -73,17 +74,26 @@ def test_the_benchmark_variant_counts_the_models_data_as_real_steps(
     curve = result["curves"][0]
     assert curve["steps"][0] > data_steps  # the first real episode ends after the data
     assert row["env_steps"] >= 400 and row["env_steps"] == curve["steps"][-1]
-    assert result["evaluations"][0]["steps"][0] == data_steps  # the practised policy
+    # the policy practised on the refitted model, after the first real episode
+    assert result["evaluations"][0]["steps"][0] == curve["steps"][0]
     # the practised policy's return on the simulator, beside the same policy's on the plant
     assert row["practice_first_return"] > 0 and row["practice_final_return"] > 0
 
 
 def test_pretraining_names_are_checked_before_anything_runs() -> None:
-    from pipelines.flows.ddopg_variants import check_algorithms, pretraining_settings
+    from pipelines.flows.ddopg_variants import (
+        check_algorithms,
+        model_options,
+        pretraining_settings,
+    )
 
-    assert pretraining_settings("ddopg-pretrained") == {"episodes": 10, "pretrain_steps": 5000}
+    assert pretraining_settings("ddopg-pretrained") == {
+        "episodes": 10, "pretrain_steps": 5000, "rounds": 1, "round_episodes": 5
+    }  # fmt: skip
+    settings = pretraining_settings("ddopg-pretrained[model_steps=50,rounds=2]")
+    assert model_options(settings) == {"num_steps": 50} and settings["rounds"] == 2
     assert pretraining_settings("ddopg-pretrained[pretrain_steps=200]")["pretrain_steps"] == 200
-    with pytest.raises(ValueError, match="'steps=3' is not one of episodes, pretrain_steps"):
+    with pytest.raises(ValueError, match="'steps=3' is not one of episodes, pretrain_steps, "):
         pretraining_settings("ddopg-pretrained[steps=3]")
     with pytest.raises(ValueError, match="positive integer"):
         pretraining_settings("ddopg-pretrained[episodes=0]")

@@ -4,7 +4,9 @@ and (slow) that the learner improves on cartpole."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -158,3 +160,32 @@ def test_ddopg_learns_cartpole() -> None:
     first = agent.curve.returns[0]
     assert first <= 10  # this seed's random MLP drops the pole at once
     assert max(agent.curve.returns) >= 95
+
+
+@pytest.mark.mujoco
+def test_refitted_pretraining_fits_models_and_the_real_surrogate_on_real_rollouts() -> None:
+    from policies.ddopg import pretrained
+    from policies.environments import plant_rollout
+    from policies.plants.cartpole_lag import CartpoleLag
+
+    seen: list[list[Trajectory]] = []
+
+    def simulator(real: list[Trajectory]) -> gym.Env[Any, Any]:
+        seen.append(real)
+        return make_env("cartpole-lag", horizon=20)  # a stand-in simulator: short episodes
+
+    config = DdopgConfig(optimizer_steps=2, hidden=(4,))
+    real = make_env("cartpole-lag")
+    practices, agent = pretrained(
+        simulator,
+        real, config, seed=3, steps=40, rounds=3, round_episodes=2,
+    )  # fmt: skip
+    assert [len(r) for r in seen] == [0, 2, 4]  # each refit sees the real rollouts so far
+    assert len(practices) == 3 and all(p.total_steps >= 40 for p in practices)
+    assert len(agent.buffer) == 4 and agent.total_steps == sum(len(t.states) for t in seen[-1])
+    assert all(len(t.states) <= 20 for p in practices for t in p.buffer.trajectories)
+    assert torch.equal(agent.params, practices[-1].params)  # the last practice's policy
+    # a real episode as the plant's rollout: the measurements the policy saw, clipped commands
+    rollout = plant_rollout(seen[-1][0], CartpoleLag())
+    np.testing.assert_array_equal(rollout.y, seen[-1][0].states[:, :2])
+    assert np.abs(rollout.u).max() <= 3.0 and np.allclose(np.diff(rollout.t), 0.01)
